@@ -1,0 +1,313 @@
+"""``BevEnv``: a highway-env scenario stepped at 10 Hz, observed through a camera rig.
+
+One step: highway-env simulates (its own cheapest observation, so nothing is computed
+twice), the vehicles are read into a world-frame snapshot with stable track ids, and the
+observation is cut from it in the ego frame: agent histories, the GT vector map, and the
+camera images with their calibration. ``info`` carries the world state (for scoring
+forecasts against what happened). ``info`` stays deterministic, as Gymnasium's checker
+demands, so the per-stage timings of the last step (milliseconds) live in
+``env.unwrapped.last_timings`` instead; the forecasting wrapper copies them into its info.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import gymnasium as gym
+import highway_env  # noqa: F401  (registers highway-env's ids)
+import numpy as np
+from gymnasium import spaces
+from gymnasium.envs.registration import load_env_creator
+
+from . import frames
+from .camera import NUSCENES_CAMERAS, CameraRig, DEFAULT_IMAGE_SIZE
+from .gt_map import RoadGeometry
+from .observation import agent_history, vector_map
+from .render import palette
+from .render.cameras import VEHICLE_HEIGHT, Boxes, CameraRenderer
+from .render.ground import GroundCanvas
+from .render.topdown import camera_mosaic, compose, topdown_panel
+from .scenarios import Scenario, get_scenario
+from .types import HISTORY_STEPS, MAP_POINTS, STEP_SECONDS, MapClass, VectorMap
+from .world import History, TrackIds, WorldState, snapshot
+
+POLICY_FREQUENCY = 10  # Hz: bevenv always steps at 10 Hz
+# highway-env options that bevenv owns; everything else in highway_config passes through.
+_RESERVED_HIGHWAY_KEYS = ("observation", "policy_frequency", "simulation_frequency")
+_ACTIONS = {"discrete": None, "continuous": {"type": "ContinuousAction"}}
+_INT_MAX = np.iinfo(np.int64).max
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Everything ``gym.make("bevenv/...", **kwargs)`` accepts besides ``render_mode``."""
+
+    cameras: Any = "nuscenes"  # "nuscenes", a list of nuScenes camera names, or a CameraRig
+    image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE  # width, height
+    depth: bool = False  # per-pixel z-depth for depth-supervised BEV models
+    gt_map: bool = True  # the privileged ground-truth vector map in the observation
+    max_agents: int = 32
+    max_map_elements: int = 128
+    agent_radius: float = 50.0  # m: vehicles farther from the ego are not in the history
+    x_range: tuple[float, float] = (-15.0, 15.0)  # perception range, ego frame
+    y_range: tuple[float, float] = (-30.0, 30.0)
+    action: str = "discrete"  # highway-env's DiscreteMetaAction, or "continuous"
+    substeps: int = 1  # simulation steps per 10 Hz step
+    highway_config: dict = field(default_factory=dict)  # passed through to highway-env
+
+    @classmethod
+    def from_kwargs(cls, **kwargs) -> "EnvConfig":
+        names = [f.name for f in fields(cls)]
+        unknown = sorted(set(kwargs) - set(names))
+        if unknown:
+            raise ValueError(f"unknown bevenv option(s) {unknown}; accepted: {names + ['render_mode']}")
+        cfg = cls(**kwargs)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        if self.action not in _ACTIONS:
+            raise ValueError(f"action must be one of {list(_ACTIONS)}, got {self.action!r}")
+        for name in ("max_agents", "max_map_elements", "substeps"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        for name in ("x_range", "y_range"):
+            lo, hi = getattr(self, name)
+            if not lo < 0 < hi:
+                raise ValueError(f"{name} must be (low, high) with low < 0 < high, got {(lo, hi)}")
+        if not isinstance(self.highway_config, dict):
+            raise ValueError(f"highway_config must be a dict of highway-env options, got {type(self.highway_config).__name__}")
+        reserved = [k for k in _RESERVED_HIGHWAY_KEYS if k in self.highway_config]
+        if reserved:
+            raise ValueError(f"highway_config may not set {reserved}: bevenv steps at 10 Hz with its own observation; use substeps")
+
+    def rig(self) -> CameraRig:
+        if isinstance(self.cameras, CameraRig):
+            return self.cameras.with_size(self.image_size)
+        base = CameraRig(NUSCENES_CAMERAS, tuple(self.image_size))
+        if isinstance(self.cameras, str):
+            if self.cameras != "nuscenes":
+                raise ValueError(f"cameras must be 'nuscenes', a list of camera names {list(base.names)}, or a CameraRig; got {self.cameras!r}")
+            return base
+        if isinstance(self.cameras, (list, tuple)) and all(isinstance(n, str) for n in self.cameras):
+            return base.select(list(self.cameras))
+        raise ValueError(f"cameras must be 'nuscenes', a list of camera names {list(base.names)}, or a CameraRig; got {self.cameras!r}")
+
+
+class BevEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": POLICY_FREQUENCY}
+
+    def __init__(self, scenario: str | Scenario = "Highway", render_mode: str | None = None, **kwargs):
+        self.scenario = scenario if isinstance(scenario, Scenario) else get_scenario(scenario)
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be one of {[None, *self.metadata['render_modes']]}, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.config = EnvConfig.from_kwargs(**kwargs)
+        self.rig = self.config.rig()
+        self._sim = self._make_simulator()
+        self.action_space = self._sim.action_space
+        self.observation_space = self._observation_space()
+        self._renderer = CameraRenderer(self.rig, depth=self.config.depth)
+        self._intrinsics = self._renderer.intrinsics
+        self._cam_to_ego = self._renderer.cam_to_ego
+        self._tracks = TrackIds()
+        self._history = History(HISTORY_STEPS)
+        self._geometry: RoadGeometry | None = None
+        self._canvas: GroundCanvas | None = None
+        self._step = 0
+        self._last_obs: dict | None = None
+        self._warned_map_overflow = False
+        self.last_timings: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ set-up
+    def _make_simulator(self) -> gym.Env:
+        sim_cfg = dict(self.scenario.config)
+        sim_cfg.update(
+            observation={"type": "AttributesObservation", "attributes": []},
+            policy_frequency=POLICY_FREQUENCY,
+            simulation_frequency=POLICY_FREQUENCY * self.config.substeps,
+        )
+        if _ACTIONS[self.config.action] is not None:
+            sim_cfg["action"] = _ACTIONS[self.config.action]
+        sim_class = load_env_creator(gym.spec(self.scenario.highway_id).entry_point)
+        accepted = set(sim_class.default_config())
+        unknown = sorted(set(self.config.highway_config) - accepted)
+        if unknown:
+            raise ValueError(f"unknown highway-env option(s) {unknown} for {self.scenario.highway_id}; accepted: {sorted(accepted - set(_RESERVED_HIGHWAY_KEYS))}")
+        sim_cfg.update(self.config.highway_config)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return sim_class(config=sim_cfg)
+
+    def _observation_space(self) -> spaces.Dict:
+        c = self.config
+        k, (w, h) = len(self.rig.cameras), self.rig.image_size
+        n, t, m = c.max_agents, HISTORY_STEPS, c.max_map_elements
+        # Finite, generous bounds: metres in the ego frame, m/s, radians.
+        box = lambda bound, *shape: spaces.Box(-bound, bound, shape, np.float32)
+        cameras = {
+            "images": spaces.Box(0, 255, (k, h, w, 3), np.uint8),
+            "intrinsics": spaces.Box(0.0, 1e5, (k, 3, 3), np.float32),
+            "cam_to_ego": box(100.0, k, 4, 4),
+        }
+        if c.depth:
+            cameras["depth"] = spaces.Box(0.0, 1e5, (k, h, w), np.float32)
+        obs = {
+            "cameras": spaces.Dict(cameras),
+            "agents": spaces.Dict({
+                "track_ids": spaces.Box(-1, _INT_MAX, (n,), np.int64),
+                "xy": box(1e4, n, t, 2),
+                "heading": box(np.pi, n, t),
+                "velocity": box(1e3, n, t, 2),
+                "size": spaces.Box(0.0, 100.0, (n, 2), np.float32),
+                "valid": spaces.Box(0, 1, (n, t), np.bool_),
+            }),
+            "ego_pose": spaces.Box(-1e7, 1e7, (3,), np.float64),
+            "timestamp": spaces.Box(0.0, 1e7, (), np.float64),
+        }
+        if c.gt_map:
+            obs["map"] = spaces.Dict({
+                "points": box(1e4, m, MAP_POINTS, 2),
+                "classes": spaces.Box(0, len(MapClass) - 1, (m,), np.int64),
+                "instance_ids": spaces.Box(-1, _INT_MAX, (m,), np.int64),
+                "mask": spaces.Box(0, 1, (m,), np.bool_),
+            })
+        return spaces.Dict(obs)
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        start = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self._sim.reset(seed=seed, options=options)
+        self._geometry = RoadGeometry.from_network(self._sim.road.network, self.scenario.crossings)
+        self._canvas = GroundCanvas(self._geometry)
+        self._step = 0
+        self._tracks.reset(self._sim.vehicle)
+        self._history.reset()
+        timings = {"sim": (time.perf_counter() - start) * 1e3}
+        obs, info = self._observe(timings)
+        return obs, info
+
+    def step(self, action):
+        if self._geometry is None:
+            raise RuntimeError("call reset() before step()")
+        if not self.action_space.contains(action if not isinstance(action, list) else np.asarray(action, np.float32)):
+            raise ValueError(f"action {action!r} is not in the action space {self.action_space}")
+        start = time.perf_counter()
+        _, reward, terminated, truncated, sim_info = self._sim.step(action)
+        self._step += 1
+        timings = {"sim": (time.perf_counter() - start) * 1e3}
+        obs, info = self._observe(timings)
+        info.update(sim_info)
+        return obs, float(reward), bool(terminated), bool(truncated), info
+
+    def render(self):
+        if self.render_mode != "rgb_array" or self._last_obs is None:
+            return None
+        obs = self._last_obs
+        mosaic = camera_mosaic(obs["cameras"]["images"], self.rig.names)
+        panel = topdown_panel(
+            vector_map(obs) if "map" in obs else None, agent_history(obs),
+            self.config.x_range, self.config.y_range, scale=8.0,
+        )
+        return compose(mosaic, panel, height=max(mosaic.shape[0], 384))
+
+    def close(self):
+        self._sim.close()
+
+    # ------------------------------------------------------------------ observation
+    @property
+    def world_state(self) -> WorldState:
+        return self._history.current
+
+    @property
+    def geometry(self) -> RoadGeometry:
+        """The episode's world-frame road geometry (for planners, metrics and figures)."""
+        return self._geometry
+
+    def _observe(self, timings: dict[str, float]) -> tuple[dict, dict]:
+        c = self.config
+        t0 = time.perf_counter()
+        ego = self._sim.vehicle
+        state = snapshot(self._step, ego, self._sim.road.vehicles, self._tracks)
+        self._history.append(state)
+        agents = self._history.agent_history(self._history.select_agents(c.max_agents, c.agent_radius))
+        t1 = time.perf_counter()
+        obs = {
+            "agents": _pad_agents(agents, c.max_agents),
+            "ego_pose": state.ego_pose,
+            "timestamp": np.array(self._step * STEP_SECONDS, np.float64),
+        }
+        if c.gt_map:
+            vmap = self._geometry.vector_map(state.xy[0], state.heading[0], c.x_range, c.y_range)
+            obs["map"] = self._pad_map(vmap)
+        t2 = time.perf_counter()
+        self._canvas.update(state.xy[0])
+        images, depth = self._renderer.render(self._canvas, state.xy[0], state.heading[0], self._boxes(state))
+        cameras = {"images": images, "intrinsics": self._intrinsics.copy(), "cam_to_ego": self._cam_to_ego.copy()}
+        if depth is not None:
+            cameras["depth"] = depth
+        obs["cameras"] = cameras
+        t3 = time.perf_counter()
+        timings.update(history=(t1 - t0) * 1e3, map=(t2 - t1) * 1e3, render=(t3 - t2) * 1e3)
+        self._last_obs = obs
+        self.last_timings = timings
+        info = {"step": self._step, "timestamp": self._step * STEP_SECONDS, "world_state": state.as_dict()}
+        return obs, info
+
+    def _boxes(self, state: WorldState) -> Boxes:
+        """Every vehicle but the ego (the cameras ride on it), plus static obstacles."""
+        to_ego = frames.world_to_ego_matrix(state.xy[0], state.heading[0])
+        objects = list(self._sim.road.objects)
+        xy = np.concatenate([state.xy[1:], np.array([o.position for o in objects]).reshape(-1, 2)])
+        heading = np.concatenate([state.heading[1:], [o.heading for o in objects]])
+        size = np.concatenate([state.size[1:], np.array([[o.LENGTH, o.WIDTH] for o in objects]).reshape(-1, 2)])
+        colors = [palette.vehicle_color(i) for i in state.track_ids[1:]] + [palette.ASPHALT] * len(objects)
+        return Boxes(
+            xy=frames.apply(to_ego, xy),
+            yaw=frames.world_to_ego_heading(heading, state.heading[0]),
+            length=size[:, 0],
+            width=size[:, 1],
+            height=np.full(len(xy), VEHICLE_HEIGHT),
+            colors=np.array(colors, np.uint8).reshape(-1, 3),
+        )
+
+    def _pad_map(self, vmap: VectorMap) -> dict:
+        m = self.config.max_map_elements
+        if vmap.num_elements > m:
+            if not self._warned_map_overflow:
+                warnings.warn(f"{vmap.num_elements} map elements exceed max_map_elements={m}; keeping the nearest")
+                self._warned_map_overflow = True
+            nearest = np.argsort(np.linalg.norm(vmap.points, axis=-1).min(axis=1), kind="stable")[:m]
+            vmap = VectorMap(vmap.points[nearest], vmap.classes[nearest], vmap.instance_ids[nearest])
+        n = vmap.num_elements
+        points = np.zeros((m, MAP_POINTS, 2), np.float32)
+        points[:n] = vmap.points
+        classes = np.zeros(m, np.int64)
+        classes[:n] = vmap.classes
+        ids = np.full(m, -1, np.int64)
+        ids[:n] = vmap.instance_ids
+        return {"points": points, "classes": classes, "instance_ids": ids, "mask": np.arange(m) < n}
+
+
+def _pad_agents(agents, n: int) -> dict:
+    k = agents.num_agents
+    def pad(a, fill=0):
+        out = np.full((n,) + a.shape[1:], fill, a.dtype)
+        out[:k] = a
+        return out
+
+    return {
+        "track_ids": pad(agents.track_ids, -1),
+        "xy": pad(agents.xy),
+        "heading": pad(agents.heading),
+        "velocity": pad(agents.velocity),
+        "size": pad(agents.size),
+        "valid": pad(agents.valid, False),
+    }

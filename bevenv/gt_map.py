@@ -1,0 +1,338 @@
+"""Ground-truth road geometry of an episode, and the per-step vector map cut from it.
+
+The road network is sampled once per episode (:meth:`RoadGeometry.from_network`) into
+world-frame polylines: lane centerlines, painted markings with their line types, the
+drivable-area boundary, and pedestrian crossings. Each step only transforms the elements
+near the ego into the ego frame, clips them to the perception range and resamples them to
+MAP_POINTS vertices (:meth:`RoadGeometry.vector_map`).
+
+Boundaries are the contour of the union of all lane surfaces (rasterised at
+``resolution``), so junctions and merges get one clean outline however highway-env drew
+them. Dividers are the painted lines that have road on both sides. Lines that highway-env
+draws twice (shared by two lanes, or repeated in intersection and racetrack) are merged
+geometrically, keeping the most visible line type.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from highway_env.road.lane import AbstractLane, LineType, StraightLane
+from highway_env.road.road import RoadNetwork
+
+from . import frames, polyline
+from .types import MAP_POINTS, MapClass, VectorMap
+
+LaneKey = tuple[str, str, int]
+
+# When two painted lines coincide, the more visible type wins.
+_LINE_PRIORITY = {LineType.CONTINUOUS_LINE: 3, LineType.CONTINUOUS: 2, LineType.STRIPED: 1}
+DUPLICATE_TOLERANCE = 0.3  # m: lines closer than this are the same line
+_CHUNK = 32  # points per culling chunk
+
+
+@dataclass(frozen=True)
+class CrossingSite:
+    """Where to paint a pedestrian crossing: across the road that holds ``lane``, centred
+    ``from_end`` metres before the lane's end, ``depth`` metres deep along the road."""
+
+    lane: LaneKey
+    from_end: float = 4.0
+    depth: float = 3.0
+
+
+@dataclass(frozen=True)
+class Marking:
+    """A painted line in the world frame."""
+
+    points: np.ndarray  # (n, 2)
+    solid: bool
+
+
+@dataclass(frozen=True)
+class LaneSample:
+    key: LaneKey
+    center: np.ndarray  # (n, 2)
+    sides: tuple[np.ndarray, np.ndarray]  # (n, 2) at lateral -w/2 and +w/2
+    line_types: tuple[int, int]
+
+
+def sample_lane(key: LaneKey, lane: AbstractLane, spacing: float) -> LaneSample:
+    """Centre and side lines of one lane, every ``spacing`` metres (both ends kept)."""
+    n = max(2, int(np.ceil(lane.length / spacing)) + 1)
+    s = np.linspace(0.0, lane.length, n)
+    if isinstance(lane, StraightLane):  # closed form: 10 km highway lanes cost nothing
+        center = lane.start + s[:, None] * lane.direction
+        half = lane.width / 2.0 * lane.direction_lateral
+        sides = (center - half, center + half)
+    else:
+        width = np.array([lane.width_at(si) for si in s])
+        center = np.array([lane.position(si, 0.0) for si in s])
+        sides = tuple(
+            np.array([lane.position(si, sign * wi / 2.0) for si, wi in zip(s, width)])
+            for sign in (-1.0, 1.0)
+        )
+    return LaneSample(key, center, sides, tuple(int(t) for t in lane.line_types))
+
+
+class _Raster:
+    """A world-aligned grid (row along world y, column along world x)."""
+
+    def __init__(self, lo: np.ndarray, hi: np.ndarray, resolution: float):
+        self.origin = lo
+        self.resolution = resolution
+        self.shape = (int(np.ceil((hi[1] - lo[1]) / resolution)) + 1, int(np.ceil((hi[0] - lo[0]) / resolution)) + 1)
+
+    def to_pixel(self, xy: np.ndarray) -> np.ndarray:
+        return (np.asarray(xy) - self.origin) / self.resolution - 0.5
+
+    def to_world(self, px: np.ndarray) -> np.ndarray:
+        return (np.asarray(px, np.float64) + 0.5) * self.resolution + self.origin
+
+    def lookup(self, image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        px = np.rint(self.to_pixel(xy)).astype(np.int64)
+        inside = (px[..., 0] >= 0) & (px[..., 0] < self.shape[1]) & (px[..., 1] >= 0) & (px[..., 1] < self.shape[0])
+        out = np.zeros(px.shape[:-1], image.dtype)
+        out[inside] = image[px[inside][:, 1], px[inside][:, 0]]
+        return out
+
+    def fixed_point(self, xy: np.ndarray, shift: int = 2) -> np.ndarray:
+        """Pixel coordinates in cv2's fixed-point format for sub-pixel drawing."""
+        return np.rint(self.to_pixel(xy) * (1 << shift)).astype(np.int32)
+
+
+class RoadGeometry:
+    """World-frame geometry of one road network, built once per episode."""
+
+    def __init__(
+        self,
+        lanes: list[LaneSample],
+        drivable_polygons: list[np.ndarray],
+        markings: list[Marking],
+        elements: list[tuple[MapClass, np.ndarray]],
+        crossings: list[np.ndarray],
+        raster: _Raster,
+        drivable: np.ndarray,
+    ):
+        self.lanes = lanes
+        self.drivable_polygons = drivable_polygons
+        self.markings = markings
+        self.crossings = crossings
+        self._raster = raster
+        self._drivable = drivable
+        line_elements = [(c, p) for c, p in elements if c != MapClass.PED_CROSSING]
+        self._classes = np.array([int(c) for c, _ in line_elements], np.int64)
+        self._points = np.concatenate([p for _, p in line_elements]) if line_elements else np.zeros((0, 2))
+        self._owner = np.concatenate(
+            [np.full(len(p), i, np.int64) for i, (_, p) in enumerate(line_elements)]
+        ) if line_elements else np.zeros(0, np.int64)
+        self._chunks = _chunk_index(self._points, self._owner)
+        self._crossing_id0 = len(line_elements)
+
+    # ------------------------------------------------------------------ building
+    @classmethod
+    def from_network(
+        cls,
+        network: RoadNetwork,
+        crossing_sites: tuple[CrossingSite, ...] = (),
+        spacing: float = 1.0,
+        resolution: float = 0.2,
+    ) -> "RoadGeometry":
+        lanes = [
+            sample_lane((a, b, i), lane, spacing)
+            for a, targets in network.graph.items()
+            for b, lane_list in targets.items()
+            for i, lane in enumerate(lane_list)
+        ]
+        if not lanes:
+            raise ValueError("the road network has no lanes")
+        all_sides = np.concatenate([s for lane in lanes for s in lane.sides])
+        raster = _Raster(all_sides.min(0) - 10.0, all_sides.max(0) + 10.0, resolution)
+
+        polygons = [
+            np.concatenate([lane.sides[0][a : b + 1], lane.sides[1][a : b + 1][::-1]])
+            for lane in lanes
+            for a, b in _chunk_bounds(len(lane.center))
+        ]
+        drivable = np.zeros(raster.shape, np.uint8)
+        cv2.fillPoly(drivable, [raster.fixed_point(p) for p in polygons], 1, cv2.LINE_8, shift=2)
+        # Close cracks (up to ~1 m) where two lanes meet at slightly different widths or
+        # headings; real gaps between roads are wider.
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+        drivable = cv2.morphologyEx(drivable, cv2.MORPH_CLOSE, kernel)
+
+        markings = _deduplicated_markings(lanes, raster)
+        boundaries = _drivable_boundaries(drivable, raster, spacing)
+        dividers = _dividers(markings, drivable, raster)
+        crossings = [_crossing_polygon(network, site, drivable, raster) for site in crossing_sites]
+        elements = (
+            [(MapClass.DIVIDER, d) for d in dividers]
+            + [(MapClass.BOUNDARY, b) for b in boundaries]
+            + [(MapClass.CENTERLINE, lane.center) for lane in lanes]
+            + [(MapClass.PED_CROSSING, c) for c in crossings]
+        )
+        return cls(lanes, polygons, markings, elements, crossings, raster, drivable)
+
+    # ------------------------------------------------------------------ queries
+    def is_drivable(self, xy: np.ndarray) -> np.ndarray:
+        """Whether world points (..., 2) lie on the road surface."""
+        return self._raster.lookup(self._drivable, xy).astype(bool)
+
+    def elements_world(self) -> list[tuple[MapClass, np.ndarray]]:
+        """Every map element as (class, world polyline); crossings last, closed."""
+        out = [
+            (MapClass(int(self._classes[i])), self._points[self._owner == i])
+            for i in range(len(self._classes))
+        ]
+        return out + [(MapClass.PED_CROSSING, np.vstack([c, c[:1]])) for c in self.crossings]
+
+    def vector_map(
+        self,
+        ego_xy: np.ndarray,
+        ego_heading: float,
+        x_range: tuple[float, float],
+        y_range: tuple[float, float],
+        num_points: int = MAP_POINTS,
+        min_length: float = 1.0,
+    ) -> VectorMap:
+        """The elements inside the ego-frame box x_range x y_range, resampled."""
+        box = (x_range[0], x_range[1], y_range[0], y_range[1])
+        radius = float(np.hypot(max(map(abs, x_range)), max(map(abs, y_range)))) + 2.0
+        to_ego = frames.world_to_ego_matrix(ego_xy, ego_heading)
+        idx = self._chunks.near(np.asarray(ego_xy, np.float64), radius)
+        owner = self._owner[idx]
+        # A new polyline starts wherever culling removed points in between.
+        breaks = (owner[1:] != owner[:-1]) | (np.diff(idx) > 1)
+        part = np.r_[0, np.cumsum(breaks)][: len(idx)]
+        part_owner = owner[np.r_[0, np.flatnonzero(breaks) + 1]] if len(idx) else owner
+        clipped, piece, source = polyline.clip_ragged_to_box(
+            frames.apply(to_ego, self._points[idx]), part, box, min_length
+        )
+        ids = part_owner[source]
+        parts = [resample_or_empty(clipped, piece, num_points)]
+        classes, instance_ids = [self._classes[ids]], [ids]
+        for k, poly in enumerate(self.crossings):
+            inside = polyline.clip_polygon_to_box(frames.apply(to_ego, poly), box)
+            if inside is not None:
+                parts.append(polyline.resample(np.vstack([inside, inside[:1]]), num_points)[None])
+                classes.append(np.array([int(MapClass.PED_CROSSING)]))
+                instance_ids.append(np.array([self._crossing_id0 + k]))
+        return VectorMap(
+            points=np.concatenate(parts).astype(np.float32),
+            classes=np.concatenate(classes).astype(np.int64),
+            instance_ids=np.concatenate(instance_ids).astype(np.int64),
+        )
+
+
+def resample_or_empty(points: np.ndarray, owner: np.ndarray, num: int) -> np.ndarray:
+    if len(owner) == 0:
+        return np.zeros((0, num, 2))
+    return polyline.resample_ragged(points, owner, num)
+
+
+# ---------------------------------------------------------------------- helpers
+def _chunk_bounds(n: int, size: int = _CHUNK) -> list[tuple[int, int]]:
+    """Inclusive (start, end) index pairs covering 0..n-1 with one point of overlap."""
+    return [(a, min(a + size, n - 1)) for a in range(0, max(n - 1, 1), size)]
+
+
+class _ChunkIndex:
+    """Runs of up to _CHUNK consecutive points with bounding circles, for culling."""
+
+    def __init__(self, centers: np.ndarray, radii: np.ndarray, starts: np.ndarray, ends: np.ndarray):
+        self.centers, self.radii, self.starts, self.ends = centers, radii, starts, ends
+
+    def near(self, xy: np.ndarray, radius: float) -> np.ndarray:
+        """Sorted indices of the points whose chunk comes within ``radius`` of ``xy``."""
+        d = self.centers - xy
+        close = np.flatnonzero(np.sqrt((d * d).sum(axis=1)) - self.radii < radius)
+        if len(close) == 0:
+            return np.zeros(0, np.int64)
+        starts, lengths = self.starts[close], self.ends[close] - self.starts[close]
+        # Concatenated aranges start..end of every selected chunk.
+        first = np.repeat(starts - np.r_[0, np.cumsum(lengths)[:-1]], lengths)
+        return first + np.arange(lengths.sum())
+
+
+def _chunk_index(points: np.ndarray, owner: np.ndarray) -> _ChunkIndex:
+    if len(points) == 0:
+        empty = np.zeros(0, np.int64)
+        return _ChunkIndex(np.zeros((0, 2)), np.zeros(0), empty, empty)
+    starts = np.r_[0, np.flatnonzero(owner[1:] != owner[:-1]) + 1]
+    within = np.arange(len(owner)) - np.repeat(starts, np.diff(np.r_[starts, len(owner)]))
+    chunk = np.cumsum(within % _CHUNK == 0) - 1
+    counts = np.bincount(chunk)
+    centers = np.stack([np.bincount(chunk, points[:, i]) for i in range(2)], 1) / counts[:, None]
+    radii = np.zeros(len(counts))
+    np.maximum.at(radii, chunk, np.linalg.norm(points - centers[chunk], axis=1))
+    chunk_starts = np.r_[0, np.cumsum(counts)[:-1]]
+    return _ChunkIndex(centers, radii + 1.0, chunk_starts, chunk_starts + counts)
+
+
+def _deduplicated_markings(lanes: list[LaneSample], raster: _Raster) -> list[Marking]:
+    sides = [
+        (lane.sides[k], lane.line_types[k])
+        for lane in lanes
+        for k in (0, 1)
+        if lane.line_types[k] in _LINE_PRIORITY
+    ]
+    sides.sort(key=lambda side: -_LINE_PRIORITY[side[1]])
+    claimed = np.zeros(raster.shape, np.uint8)
+    thickness = max(1, int(round(2 * DUPLICATE_TOLERANCE / raster.resolution)))
+    markings = []
+    for points, line_type in sides:
+        free = raster.lookup(claimed, points) == 0
+        for a, b in polyline.runs(free):
+            if b - a >= 2:
+                markings.append(Marking(points[a:b], solid=line_type != LineType.STRIPED))
+        cv2.polylines(claimed, [raster.fixed_point(points)], False, 1, thickness, cv2.LINE_8, shift=2)
+    return markings
+
+
+def _drivable_boundaries(drivable: np.ndarray, raster: _Raster, spacing: float) -> list[np.ndarray]:
+    contours, _ = cv2.findContours(drivable, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+    out = []
+    min_area = 8.0 / raster.resolution**2  # drop specks under 8 m^2
+    for contour in contours:
+        if abs(cv2.contourArea(contour)) < min_area:
+            continue
+        simple = cv2.approxPolyDP(contour, 0.75, True)[:, 0, :]
+        world = raster.to_world(simple)
+        out.append(polyline.densify(np.vstack([world, world[:1]]), spacing))
+    return out
+
+
+def _dividers(markings: list[Marking], drivable: np.ndarray, raster: _Raster) -> list[np.ndarray]:
+    """The parts of painted lines with road on both sides (not on the road's edge)."""
+    out = []
+    for marking in markings:
+        left = raster.lookup(drivable, polyline.offset(marking.points, -0.6))
+        right = raster.lookup(drivable, polyline.offset(marking.points, 0.6))
+        for a, b in polyline.runs((left > 0) & (right > 0)):
+            if b - a >= 2:
+                out.append(marking.points[a:b])
+    return out
+
+
+def _crossing_polygon(network: RoadNetwork, site: CrossingSite, drivable: np.ndarray, raster: _Raster) -> np.ndarray:
+    """A (4, 2) rectangle across the whole road surface at the site."""
+    try:
+        lane = network.get_lane(site.lane)
+    except (KeyError, IndexError) as err:
+        raise ValueError(f"crossing site {site.lane} names no lane of this road network") from err
+    s = max(0.0, lane.length - site.from_end)
+    center = np.asarray(lane.position(s, 0.0))
+    heading = lane.heading_at(s)
+    forward = np.array([np.cos(heading), np.sin(heading)])
+    lateral = np.array([-forward[1], forward[0]])
+    steps = np.arange(0.0, 40.0, raster.resolution / 2)
+    extent = []
+    for sign in (-1.0, 1.0):
+        on_road = raster.lookup(drivable, center + sign * steps[:, None] * lateral) > 0
+        off = np.flatnonzero(~on_road)
+        extent.append(sign * steps[off[0] - 1 if len(off) else -1])
+    half = site.depth / 2.0 * forward
+    a, b = center + extent[0] * lateral, center + extent[1] * lateral
+    return np.array([a - half, b - half, b + half, a + half])

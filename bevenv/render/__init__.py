@@ -1,0 +1,1 @@
+"""Camera images, the top-down panel and the mosaic."""

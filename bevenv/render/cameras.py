@@ -1,0 +1,204 @@
+"""The pseudo-camera renderer: sky, flat painted ground, and vehicles as shaded 3-D boxes.
+
+Per camera and step:
+1. rows above the horizon are a precomputed sky;
+2. rows below it are the ground texture (``GroundCanvas``) seen through the ground-plane
+   homography, which only ever maps rays that point down, so nothing behind a camera is
+   mirrored onto the image; distant ground fades into haze;
+3. boxes are drawn far to near (painter's algorithm) with back faces culled and every face
+   clipped at the near plane before projection.
+
+Optional z-depth comes out of the same passes: analytic for the ground (the camera height
+is fixed), per-pixel plane depth for each box face.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .. import frames
+from ..camera import NEAR_PLANE, CameraRig
+from . import palette
+from .ground import GroundCanvas
+
+VEHICLE_HEIGHT = 1.5  # m: highway-env vehicles have no height
+# Corner order: bottom (front-left, rear-left, rear-right, front-right), then top.
+_FACES = ((0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7), (4, 5, 6, 7))
+_FACE_INDEX = np.array(_FACES)
+_FACE_SHADE = np.array([0.62, 0.72, 0.62, 0.9, 1.0])  # left, rear, right, front, top
+_EDGE_SHADE = 0.45
+
+
+@dataclass(frozen=True)
+class Boxes:
+    """Vehicles to draw, in the ego frame (yaw counter-clockwise from +x)."""
+
+    xy: np.ndarray  # (V, 2)
+    yaw: np.ndarray  # (V,)
+    length: np.ndarray  # (V,)
+    width: np.ndarray  # (V,)
+    height: np.ndarray  # (V,)
+    colors: np.ndarray  # (V, 3) uint8
+
+    def corners(self) -> np.ndarray:
+        """(V, 8, 3) box corners in the ego frame."""
+        f = np.stack([np.cos(self.yaw), np.sin(self.yaw)], -1)
+        left = np.stack([-f[:, 1], f[:, 0]], -1)
+        lon = np.array([1, -1, -1, 1])[None, :, None] * (self.length / 2)[:, None, None]
+        lat = np.array([1, 1, -1, -1])[None, :, None] * (self.width / 2)[:, None, None]
+        base = self.xy[:, None, :] + lon * f[:, None, :] + lat * left[:, None, :]
+        bottom = np.concatenate([base, np.zeros(base.shape[:2] + (1,))], -1)
+        top = bottom.copy()
+        top[..., 2] = self.height[:, None]
+        return np.concatenate([bottom, top], axis=1)
+
+
+def clip_near(poly: np.ndarray, near: float = NEAR_PLANE) -> np.ndarray:
+    """Clip a camera-frame polygon (n, 3) to z >= near (one Sutherland-Hodgman pass)."""
+    inside = poly[:, 2] >= near
+    if inside.all():
+        return poly
+    out = []
+    n = len(poly)
+    for i in range(n):
+        cur, nxt = poly[i], poly[(i + 1) % n]
+        if inside[i]:
+            out.append(cur)
+        if inside[i] != inside[(i + 1) % n]:
+            t = (near - cur[2]) / (nxt[2] - cur[2])
+            out.append(cur + t * (nxt - cur))
+    return np.array(out).reshape(-1, 3)
+
+
+class _CameraModel:
+    """Everything about one camera that does not change between steps."""
+
+    def __init__(self, K: np.ndarray, cam_to_ego: np.ndarray, size: tuple[int, int], fog: tuple[float, float]):
+        w, h = size
+        self.K = K.astype(np.float64)
+        self.R = cam_to_ego[:3, :3].astype(np.float64)
+        self.t = cam_to_ego[:3, 3].astype(np.float64)
+        u, v = np.meshgrid(np.arange(w), np.arange(h))
+        self.rays = (np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(self.K).T).astype(np.float32)
+        down = (self.rays @ self.R.T)[..., 2]  # ego-frame z of each ray
+        # First row whose every ray points down at the ground (rows are level: no roll).
+        ground_rows = np.flatnonzero((down < -1e-6).all(axis=1))
+        self.row0 = int(ground_rows[0]) if len(ground_rows) else h
+        with np.errstate(divide="ignore"):
+            depth = np.where(down < -1e-6, -self.t[2] / down, 0.0)
+        self.ground_depth = depth.astype(np.float32)
+        self.ground_depth[: self.row0] = 0.0
+        # Sky: a vertical gradient; haze weights grow with ground distance.
+        elevation = np.clip(-down.mean(axis=1, keepdims=True) * -1.0, 0.0, 1.0)[..., None]
+        sky = (1 - elevation) * np.array(palette.SKY_HORIZON) + elevation * np.array(palette.SKY_ZENITH)
+        self.sky = np.ascontiguousarray(np.broadcast_to(sky, (h, w, 3)), dtype=np.uint8)
+        start, end = fog
+        weight = np.clip((depth[self.row0 :] - start) / (end - start), 0.0, 1.0).astype(np.float32)
+        foggy = np.flatnonzero(weight.max(axis=1) > 0)
+        self.fog_rows = int(foggy[-1]) + 1 if len(foggy) else 0
+        self.fog_weight = np.ascontiguousarray(weight[: self.fog_rows])
+        self.haze = np.full((self.fog_rows, w, 3), palette.SKY_HORIZON, np.uint8)
+
+    def ground_homography(self, canvas_to_ego: np.ndarray) -> np.ndarray:
+        """Canvas pixel -> image pixel (rows counted from row0) for points on the ground."""
+        lift = np.array([[1.0, 0.0, -self.t[0]], [0.0, 1.0, -self.t[1]], [0.0, 0.0, -self.t[2]]])
+        shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, -self.row0], [0.0, 0.0, 1.0]])
+        return shift @ self.K @ self.R.T @ lift @ canvas_to_ego
+
+
+class CameraRenderer:
+    def __init__(self, rig: CameraRig, depth: bool = False, max_distance: float = 60.0, fog: tuple[float, float] = (30.0, 55.0)):
+        self.rig = rig
+        self.depth = depth
+        self.max_distance = max_distance
+        self.intrinsics = rig.intrinsics()
+        self.cam_to_ego = rig.cam_to_ego()
+        self._cams = [_CameraModel(K, E, rig.image_size, fog) for K, E in zip(self.intrinsics, self.cam_to_ego)]
+        self._R = np.stack([c.R for c in self._cams])  # (K, 3, 3) camera-to-ego rotations
+        self._t_cam = np.einsum("kj,kji->ki", np.stack([c.t for c in self._cams]), self._R)
+        self._fx = np.array([c.K[0, 0] for c in self._cams])
+        self._cx = np.array([c.K[0, 2] for c in self._cams])
+
+    def render(
+        self, canvas: GroundCanvas, ego_xy: np.ndarray, ego_heading: float, boxes: Boxes
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """(K, H, W, 3) uint8 images and, if enabled, (K, H, W) float32 z-depth."""
+        w, h = self.rig.image_size
+        images = np.empty((len(self._cams), h, w, 3), np.uint8)
+        depth = np.empty((len(self._cams), h, w), np.float32) if self.depth else None
+        canvas_to_ego = frames.world_to_ego_matrix(ego_xy, ego_heading) @ np.linalg.inv(canvas.world_to_pixel())
+        visible_boxes = self._visible_boxes(boxes.corners(), boxes.colors.astype(np.float64))
+        for k, cam in enumerate(self._cams):
+            img = images[k]
+            img[: cam.row0] = cam.sky[: cam.row0]
+            if cam.row0 < h:
+                cv2.warpPerspective(
+                    canvas.image, cam.ground_homography(canvas_to_ego), (w, h - cam.row0),
+                    dst=img[cam.row0 :], flags=cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=palette.GRASS,
+                )
+                if cam.fog_rows:
+                    band = img[cam.row0 : cam.row0 + cam.fog_rows]
+                    band[:] = cv2.blendLinear(cam.haze, band, cam.fog_weight, 1.0 - cam.fog_weight)
+            if depth is not None:
+                depth[k] = cam.ground_depth
+            for box, color in visible_boxes[k]:
+                self._draw_box(cam, img, None if depth is None else depth[k], box, color)
+        return images, depth
+
+    def _visible_boxes(self, corners: np.ndarray, colors: np.ndarray) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+        """Per camera, far to near: (camera-frame corners (8, 3), colour) of boxes in view."""
+        out = [[] for _ in self._cams]
+        if len(corners) == 0:
+            return out
+        w = self.rig.width
+        cam_pts = np.einsum("vcj,kji->kvci", corners, self._R) - self._t_cam[:, None, None, :]
+        z = cam_pts[..., 2]
+        distance = np.linalg.norm(cam_pts.mean(axis=2), axis=-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self._fx[:, None, None] * cam_pts[..., 0] / np.maximum(z, NEAR_PLANE) + self._cx[:, None, None]
+        straddles = z.min(axis=2) <= NEAR_PLANE
+        in_view = straddles | ((u.max(axis=2) >= 0) & (u.min(axis=2) < w))
+        visible = (z.max(axis=2) > NEAR_PLANE) & (distance < self.max_distance) & in_view
+        for k, v in zip(*np.nonzero(visible)):
+            out[k].append((distance[k, v], cam_pts[k, v], colors[v]))
+        return [[(box, color) for _, box, color in sorted(boxes, key=lambda b: -b[0])] for boxes in out]
+
+    def _draw_box(self, cam: _CameraModel, img: np.ndarray, depth: np.ndarray | None, box: np.ndarray, color: np.ndarray) -> None:
+        quads = box[_FACE_INDEX]  # (5, 4, 3)
+        centers = quads.mean(axis=1)
+        front = ((centers - box.mean(axis=0)) * -centers).sum(axis=1) > 0  # back faces culled
+        clipped = box[:, 2].min() < NEAR_PLANE
+        for quad, shade in zip(quads[front], _FACE_SHADE[front]):
+            if clipped:
+                quad = clip_near(quad)
+                if len(quad) < 3:
+                    continue
+            px = quad @ cam.K.T
+            px = px[:, :2] / px[:, 2:3]
+            fixed = np.rint(px * 8).astype(np.int32)
+            face = (color * shade).tolist()
+            cv2.fillPoly(img, [fixed], face, cv2.LINE_AA, 3)
+            cv2.polylines(img, [fixed], True, [c * _EDGE_SHADE for c in face], 1, cv2.LINE_AA, 3)
+            if depth is not None:
+                _paint_plane_depth(depth, cam.rays, quad, px, (img.shape[1], img.shape[0]))
+
+
+def _paint_plane_depth(depth: np.ndarray, rays: np.ndarray, quad: np.ndarray, px: np.ndarray, size: tuple[int, int]) -> None:
+    """Write the exact z-depth of a planar face over the pixels it covers."""
+    w, h = size
+    x0, y0 = np.maximum(np.floor(px.min(0)).astype(int), 0)
+    x1, y1 = np.minimum(np.ceil(px.max(0)).astype(int) + 1, (w, h))
+    if x1 <= x0 or y1 <= y0:
+        return
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.fillPoly(mask, [np.rint((px - (x0, y0)) * 8).astype(np.int32)], 1, cv2.LINE_8, 3)
+    normal = np.cross(quad[1] - quad[0], quad[2] - quad[0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.dot(normal, quad[0]) / (rays[y0:y1, x0:x1] @ normal)
+    region = depth[y0:y1, x0:x1]
+    sel = (mask > 0) & np.isfinite(z) & (z > 0)
+    region[sel] = z[sel]

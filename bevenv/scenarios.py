@@ -1,0 +1,55 @@
+"""The stock highway-env layouts as bevenv scenarios.
+
+Each scenario names the highway-env environment it wraps, the configuration bevenv changes
+(10 Hz stepping, episode length, traffic), and where pedestrian crossings are painted
+(highway-env has none; they go across the approaches of intersections and roundabout
+entries, where a person would expect them).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from .gt_map import CrossingSite
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    highway_id: str
+    config: dict[str, Any] = field(default_factory=dict)
+    crossings: tuple[CrossingSite, ...] = ()
+
+    @property
+    def env_id(self) -> str:
+        return f"bevenv/{self.name}-v0"
+
+
+_ROUNDABOUT_ENTRIES = tuple(CrossingSite((f"{d}er", f"{d}es", 0), from_end=4.0) for d in "senw")
+_INTERSECTION_APPROACHES = tuple(CrossingSite((f"o{k}", f"ir{k}", 0), from_end=4.0) for k in range(4))
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario("Highway", "highway-v0", {"vehicles_count": 20, "duration": 40}),
+        Scenario("Merge", "merge-v0"),
+        Scenario("Roundabout", "roundabout-v0", {"duration": 20}, _ROUNDABOUT_ENTRIES),
+        Scenario("Intersection", "intersection-v0", {"duration": 20}, _INTERSECTION_APPROACHES),
+        # The one exception to DiscreteMetaAction: highway-env's racetrack only builds its
+        # ego with continuous control (its vehicle factory rejects MDPVehicle), so it keeps
+        # its own lateral-only ContinuousAction.
+        Scenario("Racetrack", "racetrack-v0", {"duration": 30}),
+        Scenario("Exit", "exit-v0", {"duration": 20}),
+        Scenario("UTurn", "u-turn-v0", {"duration": 15}),
+    )
+}
+
+
+def get_scenario(name: str) -> Scenario:
+    """Look a scenario up by name ("Roundabout") or id ("bevenv/Roundabout-v0")."""
+    key = name.removeprefix("bevenv/").removesuffix("-v0")
+    if key not in SCENARIOS:
+        accepted = ", ".join(sorted(SCENARIOS))
+        raise ValueError(f"unknown scenario {name!r}; accepted: {accepted}")
+    return SCENARIOS[key]

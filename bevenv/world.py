@@ -1,0 +1,129 @@
+"""Simulator state as arrays: stable track ids, world-frame snapshots, agent histories.
+
+``snapshot`` reads highway-env's vehicles once per step into a :class:`WorldState` (world
+frame); :class:`History` keeps the last HISTORY_STEPS snapshots and cuts the ego-frame
+:class:`AgentHistory` out of them. Everything downstream (maps, cameras, metrics) works
+from these arrays, never from simulator objects.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from . import frames
+from .types import HISTORY_STEPS, AgentHistory
+
+
+@dataclass(frozen=True)
+class WorldState:
+    """Every vehicle on the road at one step, world frame; row 0 is the ego."""
+
+    step: int
+    track_ids: np.ndarray  # (V,) int64, ascending: the ego (id 0) first
+    xy: np.ndarray  # (V, 2) float64
+    heading: np.ndarray  # (V,) float64, highway-env convention
+    velocity: np.ndarray  # (V, 2) float64
+    size: np.ndarray  # (V, 2) length, width
+    crashed: np.ndarray  # (V,) bool
+
+    def as_dict(self) -> dict:
+        """Plain arrays (for ``info``, where Gymnasium compares and vector envs merge)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "WorldState":
+        return cls(**{f.name: data[f.name] for f in fields(cls)})
+
+    @property
+    def ego_pose(self) -> np.ndarray:
+        return np.array([self.xy[0, 0], self.xy[0, 1], self.heading[0]])
+
+    def index_of(self, track_ids: np.ndarray) -> np.ndarray:
+        """Row of each track id in this state, -1 where absent."""
+        pos = np.minimum(np.searchsorted(self.track_ids, track_ids), len(self.track_ids) - 1)
+        return np.where(self.track_ids[pos] == track_ids, pos, -1)
+
+
+class TrackIds:
+    """Stable integer ids for simulator vehicles over an episode; the ego is 0."""
+
+    def __init__(self):
+        self._ids: dict[object, int] = {}
+
+    def reset(self, ego: object) -> None:
+        self._ids = {ego: 0}
+
+    def __call__(self, vehicle: object) -> int:
+        # Keyed by the object itself (not id()), so a freed vehicle's address is never reused.
+        if vehicle not in self._ids:
+            self._ids[vehicle] = len(self._ids)
+        return self._ids[vehicle]
+
+
+def snapshot(step: int, ego, vehicles, track_ids: TrackIds) -> WorldState:
+    others = [v for v in vehicles if v is not ego]
+    ordered = [ego] + sorted(others, key=track_ids)
+    return WorldState(
+        step=step,
+        track_ids=np.array([track_ids(v) for v in ordered], np.int64),
+        xy=np.array([v.position for v in ordered], np.float64).reshape(-1, 2),
+        heading=np.array([v.heading for v in ordered], np.float64),
+        velocity=np.array([v.velocity for v in ordered], np.float64).reshape(-1, 2),
+        size=np.array([[v.LENGTH, v.WIDTH] for v in ordered], np.float64).reshape(-1, 2),
+        crashed=np.array([bool(v.crashed) for v in ordered]),
+    )
+
+
+class History:
+    """The last ``steps`` world states."""
+
+    def __init__(self, steps: int = HISTORY_STEPS):
+        self.steps = steps
+        self._states: deque[WorldState] = deque(maxlen=steps)
+
+    def reset(self) -> None:
+        self._states.clear()
+
+    def append(self, state: WorldState) -> None:
+        self._states.append(state)
+
+    @property
+    def current(self) -> WorldState:
+        return self._states[-1]
+
+    def select_agents(self, max_agents: int, radius: float) -> np.ndarray:
+        """Track ids of the ego and up to max_agents - 1 nearest vehicles within radius."""
+        now = self.current
+        dist = np.linalg.norm(now.xy - now.xy[0], axis=1)
+        others = np.flatnonzero((dist <= radius) & (np.arange(len(dist)) > 0))
+        others = others[np.argsort(dist[others], kind="stable")][: max_agents - 1]
+        return now.track_ids[np.r_[0, others].astype(np.int64)]
+
+    def agent_history(self, track_ids: np.ndarray) -> AgentHistory:
+        """Histories of the given tracks in the current ego frame (oldest step first)."""
+        track_ids = np.asarray(track_ids, np.int64)
+        states = list(self._states)
+        now = states[-1]
+        # One sorted key over all stored steps (ids ascend within a step), one search.
+        counts = [len(s.track_ids) for s in states]
+        key = np.repeat(np.arange(len(states), dtype=np.int64), counts) << 32 | np.concatenate([s.track_ids for s in states])
+        query = np.arange(len(states), dtype=np.int64)[None, :] << 32 | track_ids[:, None]
+        pos = np.minimum(np.searchsorted(key, query), len(key) - 1)
+        found = key[pos] == query  # (n, stored steps)
+        rows = pos[found]
+        to_ego = frames.world_to_ego_matrix(now.xy[0], now.heading[0])
+        n, t = len(track_ids), self.steps
+        valid = np.zeros((n, t), bool)
+        valid[:, t - len(states):] = found  # steps before the first stored one stay invalid
+        xy = np.zeros((n, t, 2), np.float32)
+        heading = np.zeros((n, t), np.float32)
+        velocity = np.zeros((n, t, 2), np.float32)
+        xy[valid] = frames.apply(to_ego, np.concatenate([s.xy for s in states])[rows])
+        heading[valid] = frames.world_to_ego_heading(np.concatenate([s.heading for s in states])[rows], now.heading[0])
+        velocity[valid] = frames.rotate(to_ego, np.concatenate([s.velocity for s in states])[rows])
+        now_rows = now.index_of(track_ids)
+        size = np.where((now_rows >= 0)[:, None], now.size[np.maximum(now_rows, 0)], 0.0)
+        return AgentHistory(track_ids, xy, heading, velocity, size.astype(np.float32), valid)
