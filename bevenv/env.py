@@ -227,6 +227,11 @@ class BevEnv(gym.Env):
         return self._history.current
 
     @property
+    def simulator(self) -> gym.Env:
+        """The highway-env environment underneath (for privileged planners and figures)."""
+        return self._sim
+
+    @property
     def geometry(self) -> RoadGeometry:
         """The episode's world-frame road geometry (for planners, metrics and figures)."""
         return self._geometry

@@ -295,12 +295,16 @@ def _drivable_boundaries(drivable: np.ndarray, raster: _Raster, spacing: float) 
     contours, _ = cv2.findContours(drivable, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
     out = []
     min_area = 8.0 / raster.resolution**2  # drop specks under 8 m^2
+    half_pixel = raster.resolution / 2
     for contour in contours:
         if abs(cv2.contourArea(contour)) < min_area:
             continue
-        simple = cv2.approxPolyDP(contour, 0.75, True)[:, 0, :]
-        world = raster.to_world(simple)
-        out.append(polyline.densify(np.vstack([world, world[:1]]), spacing))
+        simple = cv2.approxPolyDP(contour, 0.5, True)[:, 0, :]
+        ring = polyline.densify(np.vstack([raster.to_world(simple)] * 2)[: len(simple) + 1], spacing)
+        # Contour points are centres of the outermost road pixels: move them half a pixel
+        # out, onto the road's edge, to whichever side is off-road.
+        probe = raster.lookup(drivable, polyline.offset(ring, raster.resolution)).mean()
+        out.append(polyline.offset(ring, half_pixel if probe < 0.5 else -half_pixel))
     return out
 
 

@@ -171,20 +171,25 @@ class CameraRenderer:
         quads = box[_FACE_INDEX]  # (5, 4, 3)
         centers = quads.mean(axis=1)
         front = ((centers - box.mean(axis=0)) * -centers).sum(axis=1) > 0  # back faces culled
-        clipped = box[:, 2].min() < NEAR_PLANE
-        for quad, shade in zip(quads[front], _FACE_SHADE[front]):
-            if clipped:
-                quad = clip_near(quad)
-                if len(quad) < 3:
-                    continue
-            px = quad @ cam.K.T
-            px = px[:, :2] / px[:, 2:3]
+        if box[:, 2].min() >= NEAR_PLANE:  # wholly in front: project the 8 corners once
+            uvw = box @ cam.K.T
+            corners_px = uvw[:, :2] / uvw[:, 2:3]
+            faces = [(quads[i], corners_px[_FACE_INDEX[i]], _FACE_SHADE[i]) for i in np.flatnonzero(front)]
+        else:
+            faces = []
+            for i in np.flatnonzero(front):
+                quad = clip_near(quads[i])
+                if len(quad) >= 3:
+                    uvw = quad @ cam.K.T
+                    faces.append((quad, uvw[:, :2] / uvw[:, 2:3], _FACE_SHADE[i]))
+        outlines = []
+        for quad, px, shade in faces:
             fixed = np.rint(px * 8).astype(np.int32)
-            face = (color * shade).tolist()
-            cv2.fillPoly(img, [fixed], face, cv2.LINE_AA, 3)
-            cv2.polylines(img, [fixed], True, [c * _EDGE_SHADE for c in face], 1, cv2.LINE_AA, 3)
+            cv2.fillPoly(img, [fixed], (color * shade).tolist(), cv2.LINE_AA, 3)
+            outlines.append(fixed)
             if depth is not None:
                 _paint_plane_depth(depth, cam.rays, quad, px, (img.shape[1], img.shape[0]))
+        cv2.polylines(img, outlines, True, (color * _EDGE_SHADE).tolist(), 1, cv2.LINE_AA, 3)
 
 
 def _paint_plane_depth(depth: np.ndarray, rays: np.ndarray, quad: np.ndarray, px: np.ndarray, size: tuple[int, int]) -> None:

@@ -16,7 +16,7 @@ from .. import polyline
 from ..gt_map import RoadGeometry
 from . import palette
 
-MARKING_WIDTH = 0.2  # m
+MARKING_WIDTH = 0.3  # m: wide enough not to alias away at 25 m in the back camera
 DASH_LENGTH, DASH_PERIOD = 3.0, 6.0  # m: dashed dividers
 ZEBRA_BAR, ZEBRA_PERIOD = 0.5, 1.0  # m: crossing stripes across the road
 _SHIFT = 3  # cv2 fixed-point bits for sub-pixel drawing
