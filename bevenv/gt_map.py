@@ -109,7 +109,6 @@ class RoadGeometry:
     def __init__(
         self,
         lanes: list[LaneSample],
-        drivable_polygons: list[np.ndarray],
         markings: list[Marking],
         elements: list[tuple[MapClass, np.ndarray]],
         crossings: list[np.ndarray],
@@ -117,7 +116,6 @@ class RoadGeometry:
         drivable: np.ndarray,
     ):
         self.lanes = lanes
-        self.drivable_polygons = drivable_polygons
         self.markings = markings
         self.crossings = crossings
         self._raster = raster
@@ -162,6 +160,9 @@ class RoadGeometry:
         # headings; real gaps between roads are wider.
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
         drivable = cv2.morphologyEx(drivable, cv2.MORPH_CLOSE, kernel)
+        # Pave the slivers that lanes crossing a junction leave between them (a few m^2);
+        # real islands (a roundabout's centre, the racetrack's infield) are far larger.
+        _fill_small_holes(drivable, raster)
 
         markings = _deduplicated_markings(lanes, raster)
         boundaries = _drivable_boundaries(drivable, raster, spacing)
@@ -173,12 +174,22 @@ class RoadGeometry:
             + [(MapClass.CENTERLINE, lane.center) for lane in lanes]
             + [(MapClass.PED_CROSSING, c) for c in crossings]
         )
-        return cls(lanes, polygons, markings, elements, crossings, raster, drivable)
+        return cls(lanes, markings, elements, crossings, raster, drivable)
 
     # ------------------------------------------------------------------ queries
     def is_drivable(self, xy: np.ndarray) -> np.ndarray:
         """Whether world points (..., 2) lie on the road surface."""
         return self._raster.lookup(self._drivable, xy).astype(bool)
+
+    def drivable_window(self, origin: np.ndarray, shape: tuple[int, int], resolution: float) -> np.ndarray:
+        """The drivable mask resampled onto another world-aligned grid whose pixel (0, 0)
+        is centred on world ``origin``: (rows, cols) uint8, 1 on the road."""
+        r = self._raster
+        scale = resolution / r.resolution
+        start = (np.asarray(origin) - r.origin) / r.resolution - 0.5
+        to_src = np.array([[scale, 0.0, start[0]], [0.0, scale, start[1]]])
+        return cv2.warpAffine(self._drivable, to_src, (shape[1], shape[0]),
+                              flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0)
 
     def elements_world(self) -> list[tuple[MapClass, np.ndarray]]:
         """Every map element as (class, world polyline); crossings last, closed."""
@@ -289,6 +300,21 @@ def _deduplicated_markings(lanes: list[LaneSample], raster: _Raster) -> list[Mar
                 markings.append(Marking(points[a:b], solid=line_type != LineType.STRIPED))
         cv2.polylines(claimed, [raster.fixed_point(points)], False, 1, thickness, cv2.LINE_8, shift=2)
     return markings
+
+
+MAX_HOLE_AREA = 20.0  # m^2
+
+
+def _fill_small_holes(drivable: np.ndarray, raster: _Raster) -> None:
+    """Fill holes under MAX_HOLE_AREA in place."""
+    contours, hierarchy = cv2.findContours(drivable, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    if hierarchy is None:
+        return
+    holes = [
+        c for c, (_, _, _, parent) in zip(contours, hierarchy[0])
+        if parent >= 0 and abs(cv2.contourArea(c)) * raster.resolution**2 < MAX_HOLE_AREA
+    ]
+    cv2.drawContours(drivable, holes, -1, 1, thickness=cv2.FILLED)
 
 
 def _drivable_boundaries(drivable: np.ndarray, raster: _Raster, spacing: float) -> list[np.ndarray]:

@@ -68,15 +68,15 @@ class GroundCanvas:
         self.resolution = resolution
         self.half_size = half_size
         self.refresh_distance = refresh_distance
-        self._road = _Strokes(geometry.drivable_polygons)
+        self._geometry = geometry
         solid = [c for m in geometry.markings if m.solid for c in _chunks(m.points)]
         self._solid = _Strokes(solid)
         self._dashed = _Strokes([d for m in geometry.markings if not m.solid for d in _dashes(m.points)])
         self._zebra = _Strokes([bar for c in geometry.crossings for bar in _zebra_bars(c)])
         size = int(round(2 * half_size / resolution))
         self.image = np.empty((size, size, 3), np.uint8)
-        self._blank = np.empty_like(self.image)
-        self._blank[:] = palette.GRASS  # copying a template is ~10x faster than a fill
+        self._grass = np.full_like(self.image, palette.GRASS)
+        self._asphalt = np.full_like(self.image, palette.ASPHALT)
         self.origin: np.ndarray | None = None  # world xy of the top-left pixel centre
 
     def world_to_pixel(self) -> np.ndarray:
@@ -98,9 +98,11 @@ class GroundCanvas:
     def _draw(self) -> None:
         lo, hi = self.origin, self.origin + 2 * self.half_size
         img = self.image
-        np.copyto(img, self._blank)
+        # The road surface is the GT map's own drivable raster, so the images and the
+        # map's boundaries can never disagree.
+        np.copyto(img, self._grass)
+        cv2.copyTo(self._asphalt, self._geometry.drivable_window(lo, img.shape[:2], self.resolution), img)
         to_px = lambda shapes: [np.rint((s - lo) / self.resolution * (1 << _SHIFT)).astype(np.int32) for s in shapes]
-        cv2.fillPoly(img, to_px(self._road.within(lo, hi)), palette.ASPHALT, cv2.LINE_8, _SHIFT)
         cv2.fillPoly(img, to_px(self._zebra.within(lo, hi)), palette.PAINT, cv2.LINE_AA, _SHIFT)
         thickness = max(1, int(round(MARKING_WIDTH / self.resolution)))
         lines = self._solid.within(lo, hi) + self._dashed.within(lo, hi)
