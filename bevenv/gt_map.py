@@ -31,6 +31,7 @@ LaneKey = tuple[str, str, int]
 _LINE_PRIORITY = {LineType.CONTINUOUS_LINE: 3, LineType.CONTINUOUS: 2, LineType.STRIPED: 1}
 DUPLICATE_TOLERANCE = 0.3  # m: lines closer than this are the same line
 _CHUNK = 32  # points per culling chunk
+SIMPLIFY_TOLERANCE = 0.02  # m: stored polylines deviate at most this from the sampled ones
 
 
 @dataclass(frozen=True)
@@ -120,7 +121,9 @@ class RoadGeometry:
         self.crossings = crossings
         self._raster = raster
         self._drivable = drivable
-        line_elements = [(c, p) for c, p in elements if c != MapClass.PED_CROSSING]
+        # Elements are stored simplified (a 10 km straight lane is two points): the per-step
+        # cut then touches a handful of vertices, and resampling restores MAP_POINTS.
+        line_elements = [(c, polyline.simplify(p, SIMPLIFY_TOLERANCE)) for c, p in elements if c != MapClass.PED_CROSSING]
         self._classes = np.array([int(c) for c, _ in line_elements], np.int64)
         self._points = np.concatenate([p for _, p in line_elements]) if line_elements else np.zeros((0, 2))
         self._owner = np.concatenate(

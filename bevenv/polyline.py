@@ -6,6 +6,7 @@ says which polyline each point belongs to, with each polyline's points contiguou
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 Box = tuple[float, float, float, float]  # xmin, xmax, ymin, ymax
@@ -22,6 +23,16 @@ def densify(points: np.ndarray, spacing: float) -> np.ndarray:
     s = arc_length(points)
     n = max(2, int(np.ceil(s[-1] / spacing)) + 1)
     return resample(points, n)
+
+
+def simplify(points: np.ndarray, tolerance: float) -> np.ndarray:
+    """Douglas-Peucker: drop vertices while staying within ``tolerance`` metres."""
+    if len(points) <= 2:
+        return points
+    # approxPolyDP works in float32: subtract the first point to keep precision far from 0.
+    origin = points[0]
+    local = (points - origin).astype(np.float32).reshape(-1, 1, 2)
+    return cv2.approxPolyDP(local, tolerance, False)[:, 0, :].astype(np.float64) + origin
 
 
 def resample(points: np.ndarray, num: int) -> np.ndarray:

@@ -23,12 +23,12 @@ from ..scenarios import SCENARIOS
 @dataclass(frozen=True)
 class SimBenchRow:
     scenario: str
-    raw_ms: float
-    bevenv_ms: dict[str, float]  # by image size label
+    raw_ms: dict[str, float]  # by image size label: the raw twin of that run
+    bevenv_ms: dict[str, float]
     render_ms: dict[str, float]
 
     def ratio(self, label: str) -> float:
-        return self.bevenv_ms[label] / self.raw_ms
+        return self.bevenv_ms[label] / self.raw_ms[label]
 
 
 def _idle_action(space: gym.Space):
@@ -38,39 +38,43 @@ def _idle_action(space: gym.Space):
     return np.zeros(space.shape, space.dtype)
 
 
-def bench_scenario(name: str, steps: int, seed: int = 0, sizes: dict[str, tuple[int, int]] | None = None) -> SimBenchRow:
-    sizes = sizes or {"default": DEFAULT_IMAGE_SIZE, "nuscenes": NUSCENES_LIKE_IMAGE_SIZE}
-    bev = {label: BevEnv(name, image_size=size) for label, size in sizes.items()}
-    raw = next(iter(bev.values()))._make_simulator()  # the same highway-env config, bare
-    envs = {"raw": raw, **bev}
-    action = _idle_action(raw.action_space)
+def _lockstep(envs: dict, steps: int, seed: int) -> dict[str, tuple[float, float]]:
+    """Step envs side by side on the same traffic: median (step ms, render ms) per env."""
+    action = _idle_action(envs["raw"].action_space)
     times = {key: [] for key in envs}
-    render = {label: [] for label in bev}
+    render = {key: [] for key in envs}
+    for env in envs.values():
+        env.reset(seed=seed)
+    episode = 0
+    for _ in range(steps):
+        done = False
+        for key, env in envs.items():
+            start = time.perf_counter()
+            _, _, terminated, truncated, _ = env.step(action)
+            times[key].append(time.perf_counter() - start)
+            render[key].append(getattr(env, "last_timings", {}).get("render", np.nan))
+            done |= terminated or truncated
+        if done:  # keep the envs in lock-step: all restart together
+            episode += 1
+            for env in envs.values():
+                env.reset(seed=seed + episode)
+    return {key: (float(np.median(times[key])) * 1e3, float(np.median(render[key]))) for key in envs}
+
+
+def bench_scenario(name: str, steps: int, seed: int = 0, sizes: dict[str, tuple[int, int]] | None = None) -> SimBenchRow:
+    """Each image size is timed against its own raw twin, so a big image's memory traffic
+    never slows the small one down."""
+    sizes = sizes or {"default": DEFAULT_IMAGE_SIZE, "nuscenes": NUSCENES_LIKE_IMAGE_SIZE}
+    raw_ms, bev_ms, render_ms = {}, {}, {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for env in envs.values():
-            env.reset(seed=seed)
-        episode = 0
-        for _ in range(steps):
-            done = False
-            for key, env in envs.items():
-                start = time.perf_counter()
-                _, _, terminated, truncated, _ = env.step(action)
-                times[key].append(time.perf_counter() - start)
-                if key in render:
-                    render[key].append(env.last_timings["render"])
-                done |= terminated or truncated
-            if done:  # keep the envs in lock-step: all restart together
-                episode += 1
-                for env in envs.values():
-                    env.reset(seed=seed + episode)
-    med = {key: float(np.median(v)) * 1e3 for key, v in times.items()}
-    return SimBenchRow(
-        scenario=name,
-        raw_ms=med["raw"],
-        bevenv_ms={label: med[label] for label in bev},
-        render_ms={label: float(np.median(v)) for label, v in render.items()},
-    )
+        for label, size in sizes.items():
+            bev = BevEnv(name, image_size=size)
+            raw = bev._make_simulator()  # the same highway-env config, bare
+            med = _lockstep({"raw": raw, "bevenv": bev}, steps, seed)
+            raw_ms[label], (bev_ms[label], render_ms[label]) = med["raw"][0], med["bevenv"]
+            bev.close()
+    return SimBenchRow(scenario=name, raw_ms=raw_ms, bevenv_ms=bev_ms, render_ms=render_ms)
 
 
 def run_sim_bench(scenarios: list[str] | None = None, steps: int = 200, seed: int = 0) -> list[SimBenchRow]:
@@ -87,8 +91,9 @@ def format_sim_bench(rows: list[SimBenchRow]) -> str:
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
-            f"{r.scenario:<13}{r.raw_ms:>8.2f} | {r.bevenv_ms['default']:>15.2f}{r.ratio('default'):>6.2f}x{r.render_ms['default']:>8.2f} |"
+            f"{r.scenario:<13}{r.raw_ms['default']:>8.2f} | {r.bevenv_ms['default']:>15.2f}{r.ratio('default'):>6.2f}x{r.render_ms['default']:>8.2f} |"
             f" {r.bevenv_ms['nuscenes']:>15.2f}{r.ratio('nuscenes'):>6.2f}x{r.render_ms['nuscenes']:>8.2f}"
         )
-    lines.append("medians of per-step times (ms), all envs stepped in lock-step on the same traffic; render = six views")
+    lines.append("medians of per-step times (ms); each bevenv size stepped in lock-step with a raw highway-env twin")
+    lines.append("on the same traffic (raw ms shown for the default-size pair); render = all cameras, ms")
     return "\n".join(lines)

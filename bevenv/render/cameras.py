@@ -119,8 +119,7 @@ class CameraRenderer:
         self._cams = [_CameraModel(K, E, rig.image_size, fog) for K, E in zip(self.intrinsics, self.cam_to_ego)]
         self._R = np.stack([c.R for c in self._cams])  # (K, 3, 3) camera-to-ego rotations
         self._t_cam = np.einsum("kj,kji->ki", np.stack([c.t for c in self._cams]), self._R)
-        self._fx = np.array([c.K[0, 0] for c in self._cams])
-        self._cx = np.array([c.K[0, 2] for c in self._cams])
+        self._K = np.stack([c.K for c in self._cams])
 
     def render(
         self, canvas: GroundCanvas, ego_xy: np.ndarray, ego_heading: float, boxes: Boxes
@@ -145,51 +144,61 @@ class CameraRenderer:
                     band[:] = cv2.blendLinear(cam.haze, band, cam.fog_weight, 1.0 - cam.fog_weight)
             if depth is not None:
                 depth[k] = cam.ground_depth
-            for box, color in visible_boxes[k]:
-                self._draw_box(cam, img, None if depth is None else depth[k], box, color)
+            for view in visible_boxes[k]:
+                self._draw_box(cam, img, None if depth is None else depth[k], view)
         return images, depth
 
-    def _visible_boxes(self, corners: np.ndarray, colors: np.ndarray) -> list[list[tuple[np.ndarray, np.ndarray]]]:
-        """Per camera, far to near: (camera-frame corners (8, 3), colour) of boxes in view."""
+    def _visible_boxes(self, corners: np.ndarray, colors: np.ndarray) -> list[list[_BoxView]]:
+        """Per camera, far to near, the boxes in view; all the per-box geometry that does not
+        depend on clipping is computed here at once for every camera and box."""
         out = [[] for _ in self._cams]
         if len(corners) == 0:
             return out
         w = self.rig.width
-        cam_pts = np.einsum("vcj,kji->kvci", corners, self._R) - self._t_cam[:, None, None, :]
+        cam_pts = corners[None] @ self._R[:, None] - self._t_cam[:, None, None, :]  # (K, V, 8, 3)
         z = cam_pts[..., 2]
-        distance = np.linalg.norm(cam_pts.mean(axis=2), axis=-1)
+        centers = cam_pts.mean(axis=2)
+        distance = np.linalg.norm(centers, axis=-1)
+        face_centers = cam_pts[:, :, _FACE_INDEX].mean(axis=3)  # (K, V, 5, 3)
+        front = ((face_centers - centers[:, :, None]) * -face_centers).sum(axis=-1) > 0  # back faces culled
         with np.errstate(divide="ignore", invalid="ignore"):
-            u = self._fx[:, None, None] * cam_pts[..., 0] / np.maximum(z, NEAR_PLANE) + self._cx[:, None, None]
-        straddles = z.min(axis=2) <= NEAR_PLANE
-        in_view = straddles | ((u.max(axis=2) >= 0) & (u.min(axis=2) < w))
+            uvw = cam_pts @ self._K.transpose(0, 2, 1)[:, None]
+            px = uvw[..., :2] / np.maximum(uvw[..., 2:3], NEAR_PLANE)
+        straddles = z.min(axis=2) < NEAR_PLANE
+        in_view = straddles | ((px[..., 0].max(axis=2) >= 0) & (px[..., 0].min(axis=2) < w))
         visible = (z.max(axis=2) > NEAR_PLANE) & (distance < self.max_distance) & in_view
+        fixed = np.rint(px * 8).astype(np.int32)
         for k, v in zip(*np.nonzero(visible)):
-            out[k].append((distance[k, v], cam_pts[k, v], colors[v]))
-        return [[(box, color) for _, box, color in sorted(boxes, key=lambda b: -b[0])] for boxes in out]
+            out[k].append((distance[k, v], _BoxView(cam_pts[k, v], None if straddles[k, v] else fixed[k, v], front[k, v], colors[v])))
+        return [[view for _, view in sorted(views, key=lambda d: -d[0])] for views in out]
 
-    def _draw_box(self, cam: _CameraModel, img: np.ndarray, depth: np.ndarray | None, box: np.ndarray, color: np.ndarray) -> None:
-        quads = box[_FACE_INDEX]  # (5, 4, 3)
-        centers = quads.mean(axis=1)
-        front = ((centers - box.mean(axis=0)) * -centers).sum(axis=1) > 0  # back faces culled
-        if box[:, 2].min() >= NEAR_PLANE:  # wholly in front: project the 8 corners once
-            uvw = box @ cam.K.T
-            corners_px = uvw[:, :2] / uvw[:, 2:3]
-            faces = [(quads[i], corners_px[_FACE_INDEX[i]], _FACE_SHADE[i]) for i in np.flatnonzero(front)]
+    def _draw_box(self, cam: _CameraModel, img: np.ndarray, depth: np.ndarray | None, view: _BoxView) -> None:
+        faces = np.flatnonzero(view.front)
+        if view.fixed_corners is not None:  # wholly in front of the camera: no clipping
+            polygons = list(view.fixed_corners[_FACE_INDEX[faces]])
         else:
-            faces = []
-            for i in np.flatnonzero(front):
-                quad = clip_near(quads[i])
+            polygons, faces_kept = [], []
+            for i in faces:
+                quad = clip_near(view.corners[_FACE_INDEX[i]])
                 if len(quad) >= 3:
                     uvw = quad @ cam.K.T
-                    faces.append((quad, uvw[:, :2] / uvw[:, 2:3], _FACE_SHADE[i]))
-        outlines = []
-        for quad, px, shade in faces:
-            fixed = np.rint(px * 8).astype(np.int32)
-            cv2.fillPoly(img, [fixed], (color * shade).tolist(), cv2.LINE_AA, 3)
-            outlines.append(fixed)
-            if depth is not None:
-                _paint_plane_depth(depth, cam.rays, quad, px, (img.shape[1], img.shape[0]))
-        cv2.polylines(img, outlines, True, (color * _EDGE_SHADE).tolist(), 1, cv2.LINE_AA, 3)
+                    polygons.append(np.rint(uvw[:, :2] / uvw[:, 2:3] * 8).astype(np.int32))
+                    faces_kept.append(i)
+            faces = np.array(faces_kept, int)
+        for polygon, shade in zip(polygons, _FACE_SHADE[faces]):
+            cv2.fillPoly(img, [polygon], (view.color * shade).tolist(), cv2.LINE_AA, 3)
+        cv2.polylines(img, polygons, True, (view.color * _EDGE_SHADE).tolist(), 1, cv2.LINE_AA, 3)
+        if depth is not None:
+            for i, polygon in zip(faces, polygons):
+                _paint_plane_depth(depth, cam.rays, view.corners[_FACE_INDEX[i]], polygon / 8.0, (img.shape[1], img.shape[0]))
+
+
+@dataclass(frozen=True)
+class _BoxView:
+    corners: np.ndarray  # (8, 3) camera frame
+    fixed_corners: np.ndarray | None  # (8, 2) cv2 fixed-point pixels; None when clipped
+    front: np.ndarray  # (5,) bool: faces turned towards the camera
+    color: np.ndarray  # (3,) float
 
 
 def _paint_plane_depth(depth: np.ndarray, rays: np.ndarray, quad: np.ndarray, px: np.ndarray, size: tuple[int, int]) -> None:
