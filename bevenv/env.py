@@ -20,7 +20,6 @@ import gymnasium as gym
 import highway_env  # noqa: F401  (registers highway-env's ids)
 import numpy as np
 from gymnasium import spaces
-from gymnasium.envs.registration import load_env_creator
 
 from . import frames
 from .camera import NUSCENES_CAMERAS, CameraRig, DEFAULT_IMAGE_SIZE
@@ -133,7 +132,7 @@ class BevEnv(gym.Env):
         )
         if _ACTIONS[self.config.action] is not None:
             sim_cfg["action"] = _ACTIONS[self.config.action]
-        sim_class = load_env_creator(gym.spec(self.scenario.highway_id).entry_point)
+        sim_class = self.scenario.simulator_class()
         accepted = set(sim_class.default_config())
         unknown = sorted(set(self.config.highway_config) - accepted)
         if unknown:
@@ -185,7 +184,9 @@ class BevEnv(gym.Env):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self._sim.reset(seed=seed, options=options)
-        self._geometry = RoadGeometry.from_network(self._sim.road.network, self.scenario.crossings)
+        # Generated networks (Town) place their own crossings; stock ones use the scenario's.
+        crossings = getattr(self._sim, "crossing_sites", self.scenario.crossings)
+        self._geometry = RoadGeometry.from_network(self._sim.road.network, tuple(crossings))
         self._canvas = GroundCanvas(self._geometry)
         self._step = 0
         self._tracks.reset(self._sim.vehicle)

@@ -11,19 +11,28 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import gymnasium as gym
+import highway_env  # noqa: F401  (registers highway-env's ids)
+from gymnasium.envs.registration import load_env_creator
+
 from .gt_map import CrossingSite
 
 
 @dataclass(frozen=True)
 class Scenario:
     name: str
-    highway_id: str
+    highway_id: str  # a highway-env Gymnasium id, or an entry point "module:Class"
     config: dict[str, Any] = field(default_factory=dict)
     crossings: tuple[CrossingSite, ...] = ()
 
     @property
     def env_id(self) -> str:
         return f"bevenv/{self.name}-v0"
+
+    def simulator_class(self) -> type:
+        """The highway-env AbstractEnv subclass this scenario runs."""
+        entry_point = self.highway_id if ":" in self.highway_id else gym.spec(self.highway_id).entry_point
+        return load_env_creator(entry_point)
 
 
 _ROUNDABOUT_ENTRIES = tuple(CrossingSite((f"{d}er", f"{d}es", 0), from_end=4.0) for d in "senw")

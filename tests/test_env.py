@@ -145,3 +145,17 @@ def test_async_vector_env():
     obs, reward, terminated, truncated, info = envs.step(np.array([1, 1]))
     assert reward.shape == (2,) and "world_state" in info
     envs.close()
+
+
+def test_record_video_writes_the_mosaic(tmp_path):
+    pytest.importorskip("moviepy")
+    from gymnasium.wrappers import RecordVideo
+
+    env = RecordVideo(gym.make("bevenv/Roundabout-v0", render_mode="rgb_array"), str(tmp_path),
+                      episode_trigger=lambda _: True, disable_logger=True)
+    env.reset(seed=0)
+    for _ in range(12):
+        env.step(1)
+    env.close()
+    videos = list(tmp_path.glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 10_000
