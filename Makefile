@@ -16,8 +16,12 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install --quiet -e ".[test]"
 	touch $@
 
+# No trained perception/prediction stack exists yet: the main job evaluates the baselines
+# that need no training (constant velocity; lane following on the privileged GT map).
 run: setup
-	$(BEVENV) rollout --episodes 2 --steps 100 --out runs/rollout
+	@echo "bevenv: no trained stack yet -- evaluating the non-learned baselines"
+	$(BEVENV) eval --scenarios Highway,Roundabout,Intersection --predictors constant_velocity,lane_following \
+		--episodes 3 --steps 150 --workers 2 --out runs/main
 
 test: setup
 	$(PY) -m pytest

@@ -32,6 +32,53 @@ def _cmd_rollout(args) -> int:
     return 0
 
 
+def _names(text: str) -> list[str]:
+    return [name.strip() for name in text.split(",") if name.strip()]
+
+
+def _cmd_eval(args) -> int:
+    from .eval.runner import evaluate
+    from .eval.summary import format_table
+
+    result = evaluate(
+        args.scenarios, args.predictors, episodes=args.episodes, seed=args.seed, steps=args.steps,
+        workers=args.workers, out=args.out, progress=not args.quiet, env_kwargs={"ego": args.ego},
+    )
+    print(format_table(result.summary))
+    print(f"results in {result.out_dir}/: results.jsonl, summary.json, summary.csv")
+    if args.figures:
+        from .eval.figures import forecast_figure
+        from .eval.runner import resolve_predictors
+
+        predictors = resolve_predictors(args.predictors)
+        for scenario in args.scenarios:
+            path = forecast_figure(scenario, predictors, result.out_dir / "figures" / f"{scenario}.png",
+                                   seed=args.seed, env_kwargs={"ego": args.ego})
+            print(f"figure: {path}")
+    return 0
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"image size must look like 160x96 (width x height), got {text!r}") from None
+    return w, h
+
+
+def _cmd_generate(args) -> int:
+    from .dataset import DatasetSpec, generate
+
+    spec = DatasetSpec(
+        scenarios=tuple(args.scenarios), episodes=args.episodes, split=args.split, seed=args.seed,
+        max_steps=args.steps, frame_stride=args.stride,
+        env_options={"image_size": list(args.image_size), "depth": args.depth, "ego": args.ego},
+    )
+    manifest = generate(args.out, spec, workers=args.workers, progress=not args.quiet)
+    print(f"{len(manifest['shards'])} episodes in {args.out}/ (manifest.json lists them)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bevenv", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -50,6 +97,35 @@ def build_parser() -> argparse.ArgumentParser:
     rollout.add_argument("--seed", type=int, default=0)
     rollout.add_argument("--out", default="runs/rollout")
     rollout.set_defaults(func=_cmd_rollout)
+
+    gen = sub.add_parser("generate", help="rollouts to a sharded, resumable dataset on disk")
+    gen.add_argument("--scenarios", type=_scenario_list, default=list(SCENARIOS), help=f"comma-separated, default all: {all_scenarios}")
+    gen.add_argument("--episodes", type=int, default=10, help="per scenario")
+    gen.add_argument("--split", choices=["train", "val", "test"], default="train")
+    gen.add_argument("--seed", type=int, default=0, help="first episode seed within the split's range")
+    gen.add_argument("--steps", type=int, default=200, help="step limit per episode")
+    gen.add_argument("--stride", type=int, default=1, help="keep every n-th step as a frame")
+    gen.add_argument("--image-size", type=_image_size, default=(160, 96), help="WIDTHxHEIGHT")
+    gen.add_argument("--depth", action="store_true", help="store per-pixel depth too")
+    gen.add_argument("--ego", choices=["autopilot", "agent"], default="autopilot")
+    gen.add_argument("--workers", type=int, default=1)
+    gen.add_argument("--out", required=True)
+    gen.add_argument("--quiet", action="store_true")
+    gen.set_defaults(func=_cmd_generate)
+
+    ev = sub.add_parser("eval", help="open-loop forecasting metrics over rollouts; resumes an interrupted run")
+    ev.add_argument("--scenarios", type=_names, default=list(SCENARIOS), help=f"comma-separated, default all: {all_scenarios}")
+    ev.add_argument("--predictors", type=_names, required=True, help="comma-separated registry names")
+    ev.add_argument("--episodes", type=int, default=5, help="per scenario; episode i uses seed + i")
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--steps", type=int, default=200, help="step limit per episode")
+    ev.add_argument("--workers", type=int, default=1, help="processes running whole episodes")
+    ev.add_argument("--out", default="runs/eval", help="results.jsonl, summary.json, summary.csv go here")
+    ev.add_argument("--ego", choices=["autopilot", "agent"], default="autopilot",
+                    help="who drives the ego: highway-env's IDM/MOBIL (default) or the IDLE meta-action")
+    ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.add_argument("--no-figures", dest="figures", action="store_false", help="skip the forecast figure per scenario")
+    ev.set_defaults(func=_cmd_eval)
     return parser
 
 

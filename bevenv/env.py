@@ -18,6 +18,7 @@ from typing import Any
 
 import gymnasium as gym
 import highway_env  # noqa: F401  (registers highway-env's ids)
+from highway_env.vehicle.behavior import IDMVehicle
 import numpy as np
 from gymnasium import spaces
 
@@ -37,7 +38,37 @@ POLICY_FREQUENCY = 10  # Hz: bevenv always steps at 10 Hz
 # highway-env options that bevenv owns; everything else in highway_config passes through.
 _RESERVED_HIGHWAY_KEYS = ("observation", "policy_frequency", "simulation_frequency")
 _ACTIONS = {"discrete": None, "continuous": {"type": "ContinuousAction"}}
+EGO_DRIVERS = ("agent", "autopilot")
 _INT_MAX = np.iinfo(np.int64).max
+
+
+def _vehicle_class_constants() -> dict[type, dict[str, object]]:
+    """The class-level parameters (UPPER_CASE attributes) of highway-env's vehicle classes."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    classes, todo = [], [Vehicle]
+    while todo:
+        cls = todo.pop()
+        classes.append(cls)
+        todo += cls.__subclasses__()
+    return {cls: {k: v for k, v in vars(cls).items() if k.isupper()} for cls in classes}
+
+
+_VEHICLE_CONSTANTS = _vehicle_class_constants()
+
+
+def restore_vehicle_class_constants() -> None:
+    """Undo highway-env's leaks between episodes of one process.
+
+    Its intersection env overwrites IDMVehicle's DISTANCE_WANTED and COMFORT_ACC_* on the
+    class at every reset, so without this an Intersection episode would change every later
+    episode of other scenarios in the same process. BevEnv calls this on every reset.
+    """
+    for cls, constants in _VEHICLE_CONSTANTS.items():
+        for name in [k for k in vars(cls) if k.isupper() and k not in constants]:
+            delattr(cls, name)
+        for name, value in constants.items():
+            setattr(cls, name, value)
 
 
 @dataclass(frozen=True)
@@ -54,6 +85,10 @@ class EnvConfig:
     x_range: tuple[float, float] = (-15.0, 15.0)  # perception range, ego frame
     y_range: tuple[float, float] = (-30.0, 30.0)
     action: str = "discrete"  # highway-env's DiscreteMetaAction, or "continuous"
+    # "agent": the actions passed to step() drive the ego. "autopilot": highway-env's IDM/MOBIL
+    # driver takes the ego along its route and actions are ignored (open-loop evaluation
+    # and datasets, where the ego should drive like the traffic around it).
+    ego: str = "agent"
     substeps: int = 1  # simulation steps per 10 Hz step
     highway_config: dict = field(default_factory=dict)  # passed through to highway-env
 
@@ -68,6 +103,8 @@ class EnvConfig:
         return cfg
 
     def validate(self) -> None:
+        if self.ego not in EGO_DRIVERS:
+            raise ValueError(f"ego must be one of {list(EGO_DRIVERS)}, got {self.ego!r}")
         if self.action not in _ACTIONS:
             raise ValueError(f"action must be one of {list(_ACTIONS)}, got {self.action!r}")
         for name in ("max_agents", "max_map_elements", "substeps"):
@@ -181,6 +218,7 @@ class BevEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         start = time.perf_counter()
+        restore_vehicle_class_constants()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self._sim.reset(seed=seed, options=options)
@@ -188,6 +226,8 @@ class BevEnv(gym.Env):
         crossings = getattr(self._sim, "crossing_sites", self.scenario.crossings)
         self._geometry = RoadGeometry.from_network(self._sim.road.network, tuple(crossings))
         self._canvas = GroundCanvas(self._geometry)
+        if self.config.ego == "autopilot":
+            _hand_ego_to_autopilot(self._sim)
         self._step = 0
         self._tracks.reset(self._sim.vehicle)
         self._history.reset()
@@ -300,6 +340,19 @@ class BevEnv(gym.Env):
         ids = np.full(m, -1, np.int64)
         ids[:n] = vmap.instance_ids
         return {"points": points, "classes": classes, "instance_ids": ids, "mask": np.arange(m) < n}
+
+
+def _hand_ego_to_autopilot(sim) -> None:
+    """Replace the controlled vehicle by an IDM/MOBIL vehicle in the same state and route."""
+    ego = sim.vehicle
+    auto = IDMVehicle(
+        ego.road, ego.position, heading=ego.heading, speed=ego.speed,
+        target_lane_index=getattr(ego, "target_lane_index", ego.lane_index),
+        target_speed=getattr(ego, "target_speed", ego.speed), route=getattr(ego, "route", None),
+    )
+    sim.road.vehicles[sim.road.vehicles.index(ego)] = auto
+    sim.controlled_vehicles = [auto]
+    sim.action_type.controlled_vehicle = auto
 
 
 def _pad_agents(agents, n: int) -> dict:

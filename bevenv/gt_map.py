@@ -64,7 +64,7 @@ def sample_lane(key: LaneKey, lane: AbstractLane, spacing: float) -> LaneSample:
     """Centre and side lines of one lane, every ``spacing`` metres (both ends kept)."""
     n = max(2, int(np.ceil(lane.length / spacing)) + 1)
     s = np.linspace(0.0, lane.length, n)
-    if isinstance(lane, StraightLane):  # closed form: 10 km highway lanes cost nothing
+    if type(lane) is StraightLane:  # closed form (not its SineLane subclass): 10 km lanes cost nothing
         center = lane.start + s[:, None] * lane.direction
         half = lane.width / 2.0 * lane.direction_lateral
         sides = (center - half, center + half)

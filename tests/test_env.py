@@ -159,3 +159,18 @@ def test_record_video_writes_the_mosaic(tmp_path):
     env.close()
     videos = list(tmp_path.glob("*.mp4"))
     assert len(videos) == 1 and videos[0].stat().st_size > 10_000
+
+
+def test_autopilot_drives_the_ego_whatever_the_action():
+    runs = []
+    for action in (0, 4):  # LANE_LEFT vs SLOWER: ignored under the autopilot
+        env = gym.make("bevenv/Highway-v0", ego="autopilot")
+        env.reset(seed=1)
+        for _ in range(30):
+            obs, *_ = env.step(action)
+        runs.append(obs["ego_pose"].copy())
+        assert obs["agents"]["track_ids"][0] == 0
+        env.close()
+    np.testing.assert_array_equal(runs[0], runs[1])
+    with pytest.raises(ValueError, match="autopilot"):
+        gym.make("bevenv/Highway-v0", ego="robot")

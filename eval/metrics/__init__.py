@@ -3,6 +3,9 @@
 Each metric is a pure numpy function returning one value per agent, shape (N,).
 ``make_metric(name)`` builds one by its report name; ``METRICS`` lists the standard set,
 which is also what ``open_loop_metrics`` returns by default.
+
+Vector-map detection (MapTR's Chamfer AP / mAP) lives in ``map_ap``: accumulate frames with
+``MapAPAccumulator`` and read the keys listed by ``map_ap_keys``.
 """
 
 from __future__ import annotations
@@ -27,6 +30,20 @@ from .displacement import (
     min_fde_at,
     top_k,
     validate_inputs,
+)
+from .map_ap import (
+    MAP_AP_CLASSES,
+    MAP_AP_NUM_POINTS,
+    MAP_AP_THRESHOLDS_M,
+    MATCHING_MODES,
+    MapAPAccumulator,
+    average_precision,
+    chamfer_distance_matrix,
+    map_ap_key,
+    map_ap_keys,
+    map_ap_metrics,
+    match_frame,
+    resample_polylines,
 )
 from .miss_rate import MISS_THRESHOLD_M, misses
 from .open_loop import DEFAULT_HORIZONS_S, DEFAULT_KS, metric_name, open_loop_metrics
@@ -82,15 +99,26 @@ __all__ = [
     "DEFAULT_HORIZONS_S",
     "DEFAULT_K",
     "DEFAULT_KS",
+    "MAP_AP_CLASSES",
+    "MAP_AP_NUM_POINTS",
+    "MAP_AP_THRESHOLDS_M",
+    "MATCHING_MODES",
     "METRICS",
     "MISS_THRESHOLD_M",
     "STEP_SECONDS",
+    "MapAPAccumulator",
     "MetricFn",
     "ade_per_mode",
+    "average_precision",
     "brier_min_fde",
+    "chamfer_distance_matrix",
     "fde_per_mode",
     "horizon_steps",
     "make_metric",
+    "map_ap_key",
+    "map_ap_keys",
+    "map_ap_metrics",
+    "match_frame",
     "metric_name",
     "min_ade",
     "min_ade_at",
@@ -98,6 +126,7 @@ __all__ = [
     "min_fde_at",
     "misses",
     "open_loop_metrics",
+    "resample_polylines",
     "top_k",
     "validate_inputs",
 ]

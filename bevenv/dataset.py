@@ -1,0 +1,234 @@
+"""Rollouts to a dataset on disk, and a reader for training.
+
+One episode is one shard: a compressed ``.npz`` of every frame's calibration, ego pose,
+agent histories and futures, GT vector map and PNG-encoded camera images (optionally
+depth). Shards are written atomically (temp file, then rename), so an interrupted run leaves
+only whole shards and, started again, generates just the missing ones. The manifest records
+the spec, package versions, seeds and split before any shard is written, and a run with a
+different spec into the same folder is refused rather than mixed in. Memory stays bounded by
+one episode per worker.
+
+Splits are disjoint by construction: each split draws its episode seeds from its own range.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import warnings
+from dataclasses import asdict, dataclass, field
+from functools import lru_cache
+from importlib.metadata import version
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from . import frames
+from .env import BevEnv
+from .scenarios import get_scenario
+from .types import FUTURE_STEPS, HISTORY_STEPS
+from .world import WorldState
+
+SPLIT_SEED_OFFSET = {"train": 0, "val": 1_000_000, "test": 2_000_000}
+MANIFEST = "manifest.json"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    scenarios: tuple[str, ...]
+    episodes: int  # per scenario
+    split: str = "train"
+    seed: int = 0  # first episode seed within the split's range
+    max_steps: int = 200  # per episode
+    frame_stride: int = 1  # keep every n-th step as a frame
+    env_options: dict = field(default_factory=dict)  # passed to BevEnv (image_size, depth, ...)
+
+    def __post_init__(self):
+        if self.split not in SPLIT_SEED_OFFSET:
+            raise ValueError(f"split must be one of {list(SPLIT_SEED_OFFSET)}, got {self.split!r}")
+        for name in ("episodes", "max_steps", "frame_stride"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for s in self.scenarios:
+            get_scenario(s)
+
+    def shards(self) -> list[tuple[str, int]]:
+        """(scenario, episode seed) of every shard, in a fixed order."""
+        base = SPLIT_SEED_OFFSET[self.split] + self.seed
+        return [(get_scenario(s).name, base + i) for s in self.scenarios for i in range(self.episodes)]
+
+
+def shard_name(scenario: str, seed: int) -> str:
+    return f"{scenario}-{seed:08d}.npz"
+
+
+# ---------------------------------------------------------------------- one episode
+def future_trajectories(states: list[WorldState], t: int, track_ids: np.ndarray, steps: int = FUTURE_STEPS) -> tuple[np.ndarray, np.ndarray]:
+    """Where each track is over the ``steps`` steps after ``t``, in the ego frame at ``t``:
+    (n, steps, 2) positions and (n, steps) validity (False once the track is gone)."""
+    to_ego = frames.world_to_ego_matrix(states[t].xy[0], states[t].heading[0])
+    xy = np.zeros((len(track_ids), steps, 2), np.float32)
+    valid = np.zeros((len(track_ids), steps), bool)
+    for j, state in enumerate(states[t + 1 : t + 1 + steps]):
+        rows = state.index_of(track_ids)
+        ok = (rows >= 0) & (track_ids >= 0)
+        xy[ok, j] = frames.apply(to_ego, state.xy[rows[ok]])
+        valid[ok, j] = True
+    return xy, valid
+
+
+def _encode_png(images: np.ndarray) -> list[bytes]:
+    return [cv2.imencode(".png", img[..., ::-1])[1].tobytes() for img in images]
+
+
+def rollout_shard(spec: DatasetSpec, scenario: str, seed: int) -> dict[str, np.ndarray]:
+    """Run one episode (the ego keeps lane and speed) and pack its frames."""
+    from .eval.bench_sim import _idle_action
+
+    env = BevEnv(scenario, **spec.env_options)
+    action = _idle_action(env.action_space)
+    observations, states = [], []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        obs, info = env.reset(seed=seed)
+        for _ in range(spec.max_steps):
+            observations.append(obs)
+            states.append(WorldState.from_dict(info["world_state"]))
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+    env.close()
+    keep = list(range(0, len(observations), spec.frame_stride))
+    pngs, futures, future_valid = [], [], []
+    for t in keep:
+        pngs += _encode_png(observations[t]["cameras"]["images"])
+        xy, valid = future_trajectories(states, t, observations[t]["agents"]["track_ids"])
+        futures.append(xy)
+        future_valid.append(valid)
+    stack = lambda get: np.stack([get(observations[t]) for t in keep])
+    out = {
+        "step": np.array(keep, np.int64),
+        "intrinsics": observations[0]["cameras"]["intrinsics"],
+        "cam_to_ego": observations[0]["cameras"]["cam_to_ego"],
+        "png": np.frombuffer(b"".join(pngs), np.uint8),
+        "png_offsets": np.cumsum([0] + [len(p) for p in pngs]).astype(np.int64),
+        "ego_pose": stack(lambda o: o["ego_pose"]),
+        "future_xy": np.stack(futures),
+        "future_valid": np.stack(future_valid),
+    }
+    for key in ("track_ids", "xy", "heading", "velocity", "size", "valid"):
+        out[f"agents_{key}"] = stack(lambda o: o["agents"][key])
+    if "map" in observations[0]:
+        for key in ("points", "classes", "instance_ids", "mask"):
+            out[f"map_{key}"] = stack(lambda o: o["map"][key])
+    if "depth" in observations[0]["cameras"]:
+        out["depth"] = stack(lambda o: o["cameras"]["depth"]).astype(np.float16)
+    return out
+
+
+def write_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------- the whole set
+def _manifest(spec: DatasetSpec) -> dict:
+    packages = {p: version(p) for p in ("bevenv", "highway-env", "gymnasium", "numpy", "opencv-python-headless")}
+    return {
+        "format": FORMAT_VERSION,
+        "spec": {**asdict(spec), "scenarios": list(spec.scenarios)},
+        "packages": packages,
+        "history_steps": HISTORY_STEPS,
+        "future_steps": FUTURE_STEPS,
+        "shards": [{"scenario": s, "seed": seed, "file": shard_name(s, seed)} for s, seed in spec.shards()],
+    }
+
+
+def _check_or_write_manifest(out_dir: Path, spec: DatasetSpec) -> dict:
+    manifest = _manifest(spec)
+    path = out_dir / MANIFEST
+    if path.exists():
+        existing = json.loads(path.read_text())
+        if existing["spec"] != manifest["spec"] or existing["format"] != FORMAT_VERSION:
+            raise ValueError(f"{out_dir} holds a dataset with another spec ({existing['spec']}); use another folder")
+        return existing
+    tmp = path.with_name(MANIFEST + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, path)
+    return manifest
+
+
+def _generate_one(job: tuple[DatasetSpec, str, int, str]) -> str:
+    spec, scenario, seed, path = job
+    write_atomic(Path(path), rollout_shard(spec, scenario, seed))
+    return path
+
+
+def generate(out_dir: str | Path, spec: DatasetSpec, workers: int = 1, progress: bool = True) -> dict:
+    """Write the dataset (or its missing shards) to ``out_dir``; returns the manifest."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    manifest = _check_or_write_manifest(out_dir, spec)
+    for stale in out_dir.glob("*.tmp"):  # a shard cut off mid-write
+        stale.unlink()
+    jobs = [(spec, s["scenario"], s["seed"], str(out_dir / s["file"])) for s in manifest["shards"] if not (out_dir / s["file"]).exists()]
+    bar = tqdm(total=len(manifest["shards"]), initial=len(manifest["shards"]) - len(jobs), desc="generate", unit="episode", disable=not progress)
+    if workers <= 1:
+        for job in jobs:
+            _generate_one(job)
+            bar.update()
+    else:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for _ in pool.imap_unordered(_generate_one, jobs):
+                bar.update()
+    bar.close()
+    return manifest
+
+
+# ---------------------------------------------------------------------- reading
+class FrameDataset:
+    """Random access to frames: ``ds[i]`` is a dict of arrays with decoded images.
+
+    Shards are loaded on demand and the most recent few kept (``cache_shards``), so a
+    shuffled pass over 10,000 frames never holds more than a few episodes in memory.
+    """
+
+    def __init__(self, root: str | Path, cache_shards: int = 4):
+        self.root = Path(root)
+        self.manifest = json.loads((self.root / MANIFEST).read_text())
+        self.files = [s["file"] for s in self.manifest["shards"] if (self.root / s["file"]).exists()]
+        if not self.files:
+            raise ValueError(f"{self.root} has no shards yet; run `bevenv generate` first")
+        counts = [len(np.load(self.root / f)["step"]) for f in self.files]
+        self._index = [(k, i) for k, n in enumerate(counts) for i in range(n)]
+        self._load = lru_cache(maxsize=cache_shards)(self._load_shard)
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def _load_shard(self, k: int) -> dict[str, np.ndarray]:
+        with np.load(self.root / self.files[k]) as z:
+            return {name: z[name] for name in z.files}
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        k, t = self._index[i]
+        shard = self._load(k)
+        num_cams = len(shard["intrinsics"])
+        off = shard["png_offsets"]
+        images = np.stack([
+            cv2.imdecode(shard["png"][off[j] : off[j + 1]], cv2.IMREAD_COLOR)[..., ::-1]
+            for j in range(t * num_cams, (t + 1) * num_cams)
+        ])
+        frame = {"images": images, "intrinsics": shard["intrinsics"], "cam_to_ego": shard["cam_to_ego"]}
+        for name, value in shard.items():
+            if name not in frame and name not in ("png", "png_offsets") and value.ndim and len(value) == len(shard["step"]):
+                frame[name] = value[t]
+        return frame

@@ -1,0 +1,255 @@
+"""The open-loop evaluation runner behind ``bevenv eval``.
+
+Episode i of a scenario is reset with seed ``seed + i`` and driven by a fixed ego action
+(IDLE), so the rollout does not depend on the predictors: every predictor of a run forecasts
+on the same observations (a paired comparison), and a predictor added later sees the same
+rollouts again. Each finished episode appends its records to ``results.jsonl`` (flushed and
+fsynced), one per predictor x protocol; a run started again on the same folder reads them,
+drops a half-written tail, and runs only what is missing.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from ..env import BevEnv
+from ..predictor import Predictor, make_predictor
+from ..scenarios import get_scenario
+from ..world import WorldState
+from ..wrappers import ForecastingModule
+from .bench_sim import _idle_action
+from .forecasting import PROTOCOLS, OpenLoopScorer, sample_means
+from .summary import SummaryRow, summarize, write_summary
+
+RESULTS_FILE = "results.jsonl"
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One episode to run: which predictors still need it, and the run's settings."""
+
+    scenario: str
+    episode: int
+    seed: int
+    predictors: tuple[str, ...]
+    max_steps: int
+    env_kwargs: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    records: list[dict]  # every record of the run's scenarios x predictors x seeds
+    summary: list[SummaryRow]
+    out_dir: Path
+
+
+# ---------------------------------------------------------------------- one episode
+def run_episode(task: EpisodeTask, predictors: Mapping[str, Predictor]) -> list[dict]:
+    """Roll one episode out, forecast with every predictor each step, score, make records."""
+    env = BevEnv(task.scenario, **task.env_kwargs)
+    module = ForecastingModule.for_env(env, predictors)
+    scorer = OpenLoopScorer()
+    action = _idle_action(env.action_space)
+    timings: dict[str, dict[str, list[float]]] = {name: {} for name in predictors}
+
+    def observe(obs: dict, info: dict) -> None:
+        out = module(obs)
+        scorer.add(WorldState.from_dict(info["world_state"]), out.forecasts)
+        for name in predictors:
+            for stage, ms in {**env.last_timings, **out.timings, "predict": out.predict_ms[name]}.items():
+                timings[name].setdefault(stage, []).append(ms)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        obs, info = env.reset(seed=task.seed)
+        module.reset()
+        observe(obs, info)
+        steps = 0
+        while steps < task.max_steps:
+            obs, _, terminated, truncated, info = env.step(action)
+            steps += 1
+            observe(obs, info)
+            if terminated or truncated:
+                break
+    env.close()
+    samples = scorer.samples()
+    return [
+        {
+            "scenario": task.scenario, "episode": task.episode, "seed": task.seed,
+            "predictor": name, "protocol": protocol,
+            "steps": steps, "max_steps": task.max_steps, "env_kwargs": task.env_kwargs,
+            "n_samples": len(next(iter(samples[name, protocol].values()), [])),
+            "metrics": sample_means(samples[name, protocol]),
+            "timings_ms": {stage: float(np.median(v)) for stage, v in timings[name].items()},
+        }
+        for name in predictors for protocol in PROTOCOLS
+    ]
+
+
+# ---------------------------------------------------------------------- results file
+def read_records(path: Path) -> tuple[list[dict], bool]:
+    """The complete records of a results file, and whether a half-written tail was dropped."""
+    if not path.exists():
+        return [], False
+    data = path.read_bytes()
+    end = data.rfind(b"\n") + 1
+    records = []
+    for number, line in enumerate(data[:end].splitlines(), 1):
+        if line.strip():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError as err:
+                raise ValueError(f"{path}:{number} is not a JSON record ({err}); only the last line may be half-written") from None
+    return records, end < len(data)
+
+
+def append_records(path: Path, records: list[dict]) -> None:
+    """Append in one write, then flush and fsync, so a crash loses at most this episode."""
+    with path.open("a") as f:
+        f.write("".join(json.dumps(r) + "\n" for r in records))
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _rewrite(path: Path, records: list[dict]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w") as f:
+        f.write("".join(json.dumps(r) + "\n" for r in records))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _episode_key(record: dict) -> tuple[str, int, str]:
+    return record["scenario"], record["seed"], record["predictor"]
+
+
+def complete_records(records: list[dict]) -> list[dict]:
+    """Records of (scenario, seed, predictor) episodes that hold every protocol, first copy kept."""
+    first: dict[tuple, dict] = {}
+    for r in records:
+        first.setdefault((*_episode_key(r), r["protocol"]), r)
+    protocols: dict[tuple, set[str]] = {}
+    for r in first.values():
+        protocols.setdefault(_episode_key(r), set()).add(r["protocol"])
+    return [r for r in first.values() if protocols[_episode_key(r)] == set(PROTOCOLS)]
+
+
+def _check_settings(records: list[dict], max_steps: int, env_kwargs: dict, path: Path) -> None:
+    for r in records:
+        if r["max_steps"] != max_steps or r["env_kwargs"] != env_kwargs:
+            raise ValueError(
+                f"{path} holds episodes run with steps={r['max_steps']}, env_kwargs={r['env_kwargs']}; "
+                f"this run asks for steps={max_steps}, env_kwargs={env_kwargs}: use another output folder"
+            )
+
+
+def load_for_resume(path: Path, max_steps: int, env_kwargs: dict) -> list[dict]:
+    """Complete records already on disk; the file is rewritten (atomically) without the rest."""
+    records, torn = read_records(path)
+    kept = complete_records(records)
+    _check_settings(kept, max_steps, env_kwargs, path)
+    if torn or len(kept) != len(records):
+        _rewrite(path, kept)
+    return kept
+
+
+# ---------------------------------------------------------------------- the run
+def resolve_predictors(predictors: Sequence[str | Predictor]) -> dict[str, Predictor]:
+    """Names are made from the registry; instances are used as given, keyed by their name."""
+    out: dict[str, Predictor] = {}
+    for p in predictors:
+        predictor = make_predictor(p) if isinstance(p, str) else p
+        name = p if isinstance(p, str) else predictor.name
+        if name in out:
+            raise ValueError(f"predictor {name!r} is listed twice")
+        out[name] = predictor
+    if not out:
+        raise ValueError("no predictors given")
+    return out
+
+
+def plan_tasks(scenarios: Sequence[str], predictors: Sequence[str], episodes: int, seed: int, max_steps: int,
+               env_kwargs: dict, done: set[tuple[str, int, str]]) -> list[EpisodeTask]:
+    """Every episode some predictor still needs, with just those predictors."""
+    tasks = []
+    for scenario in scenarios:
+        for i in range(episodes):
+            missing = tuple(p for p in predictors if (scenario, seed + i, p) not in done)
+            if missing:
+                tasks.append(EpisodeTask(scenario, i, seed + i, missing, max_steps, env_kwargs))
+    return tasks
+
+
+_WORKER_PREDICTORS: dict[str, Predictor] = {}
+
+
+def _init_worker(predictors: dict[str, Predictor]) -> None:
+    _WORKER_PREDICTORS.update(predictors)
+
+
+def _run_in_worker(task: EpisodeTask) -> list[dict]:
+    return run_episode(task, {name: _WORKER_PREDICTORS[name] for name in task.predictors})
+
+
+def _run_tasks(tasks: list[EpisodeTask], predictors: dict[str, Predictor], workers: int):
+    """Yield each task's records as it finishes: in-process, or over spawned workers."""
+    if workers == 1 or len(tasks) <= 1:
+        for task in tasks:
+            yield run_episode(task, {name: predictors[name] for name in task.predictors})
+        return
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(predictors,)) as pool:
+        yield from pool.imap_unordered(_run_in_worker, tasks)
+
+
+def evaluate(
+    scenarios: Sequence[str],
+    predictors: Sequence[str | Predictor],
+    *,
+    episodes: int = 5,
+    seed: int = 0,
+    steps: int = 200,
+    workers: int = 1,
+    out: str | Path = "runs/eval",
+    env_kwargs: Mapping | None = None,
+    progress: bool = True,
+) -> EvalResult:
+    """Run (or resume) an open-loop evaluation; write results.jsonl, summary.json and summary.csv.
+
+    ``predictors`` are registry names or Predictor instances (with ``workers > 1`` each
+    worker gets a pickled copy). ``env_kwargs`` go to every BevEnv (e.g. ``image_size``).
+    """
+    for name, value in (("episodes", episodes), ("steps", steps), ("workers", workers)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    scenarios = [get_scenario(s).name for s in scenarios]
+    if not scenarios:
+        raise ValueError("no scenarios given")
+    resolved = resolve_predictors(predictors)
+    env_kwargs = json.loads(json.dumps(dict(env_kwargs or {})))  # as it reads back from the file
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / RESULTS_FILE
+    records = load_for_resume(path, steps, env_kwargs)
+    done = {_episode_key(r) for r in records}
+    tasks = plan_tasks(scenarios, list(resolved), episodes, seed, steps, env_kwargs, done)
+    with tqdm(total=len(tasks), desc="eval", unit="episode", disable=not progress) as bar:
+        for new in _run_tasks(tasks, resolved, workers):
+            append_records(path, new)
+            records += new
+            bar.update()
+    seeds = range(seed, seed + episodes)
+    ours = [r for r in records if r["scenario"] in scenarios and r["predictor"] in resolved and r["seed"] in seeds]
+    summary = summarize(ours)
+    write_summary(summary, out_dir)
+    return EvalResult(ours, summary, out_dir)
