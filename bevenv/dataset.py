@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import frames
-from .env import BevEnv
+from .env import BevEnv, idle_action
 from .scenarios import get_scenario
 from .types import FUTURE_STEPS, HISTORY_STEPS
 from .world import WorldState
@@ -87,10 +87,8 @@ def _encode_png(images: np.ndarray) -> list[bytes]:
 
 def rollout_shard(spec: DatasetSpec, scenario: str, seed: int) -> dict[str, np.ndarray]:
     """Run one episode (the ego keeps lane and speed) and pack its frames."""
-    from .eval.bench_sim import _idle_action
-
     env = BevEnv(scenario, **spec.env_options)
-    action = _idle_action(env.action_space)
+    action = idle_action(env.action_space)
     observations, states = [], []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -342,6 +342,13 @@ class BevEnv(gym.Env):
         return {"points": points, "classes": classes, "instance_ids": ids, "mask": np.arange(m) < n}
 
 
+def idle_action(space: gym.Space):
+    """A fixed, valid action: IDLE for meta-actions (keep lane and speed), zero otherwise."""
+    if isinstance(space, spaces.Discrete):
+        return 1
+    return np.zeros(space.shape, space.dtype)
+
+
 def _hand_ego_to_autopilot(sim) -> None:
     """Replace the controlled vehicle by an IDM/MOBIL vehicle in the same state and route."""
     ego = sim.vehicle

@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..camera import DEFAULT_IMAGE_SIZE, NUSCENES_LIKE_IMAGE_SIZE
-from ..env import BevEnv
+from ..env import BevEnv, idle_action
 from ..scenarios import SCENARIOS
 
 
@@ -31,16 +31,9 @@ class SimBenchRow:
         return self.bevenv_ms[label] / self.raw_ms[label]
 
 
-def _idle_action(space: gym.Space):
-    """A fixed, valid action: IDLE for meta-actions, zero for continuous control."""
-    if isinstance(space, gym.spaces.Discrete):
-        return 1
-    return np.zeros(space.shape, space.dtype)
-
-
 def _lockstep(envs: dict, steps: int, seed: int) -> dict[str, tuple[float, float]]:
     """Step envs side by side on the same traffic: median (step ms, render ms) per env."""
-    action = _idle_action(envs["raw"].action_space)
+    action = idle_action(envs["raw"].action_space)
     times = {key: [] for key in envs}
     render = {key: [] for key in envs}
     for env in envs.values():

@@ -9,12 +9,11 @@ from typing import Mapping
 import cv2
 import numpy as np
 
-from ..env import BevEnv
+from ..env import BevEnv, idle_action
 from ..observation import agent_history, vector_map
 from ..predictor import Predictor
 from ..render.topdown import camera_mosaic, compose, topdown_panel
 from ..wrappers import ForecastingModule
-from .bench_sim import _idle_action
 
 PANEL_SCALE = 8.0  # px per metre
 
@@ -31,7 +30,7 @@ def forecast_figure(scenario: str, predictors: Mapping[str, Predictor], out_path
     per predictor with its six modes (the most probable one darker) over the GT map."""
     env = BevEnv(scenario, **(env_kwargs or {}))
     module = ForecastingModule.for_env(env, predictors)
-    action = _idle_action(env.action_space)
+    action = idle_action(env.action_space)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         obs, _ = env.reset(seed=seed)

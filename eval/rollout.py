@@ -12,9 +12,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..env import BevEnv
+from ..env import BevEnv, idle_action
 from ..scenarios import SCENARIOS
-from .bench_sim import _idle_action
 
 FIGURE_STEP = 20  # the mosaic shows the scene 2 s into the episode
 
@@ -35,7 +34,7 @@ def run_rollouts(scenarios: list[str] | None, episodes: int, steps: int, seed: i
     rows = []
     for name in tqdm(scenarios or list(SCENARIOS), desc="rollout", unit="scenario"):
         env = BevEnv(name, render_mode="rgb_array")
-        action = _idle_action(env.action_space)
+        action = idle_action(env.action_space)
         lengths, crashes, agents, elements, stages = [], [], [], [], {}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

@@ -21,12 +21,11 @@ from typing import Mapping, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from ..env import BevEnv
+from ..env import BevEnv, idle_action
 from ..predictor import Predictor, make_predictor
 from ..scenarios import get_scenario
 from ..world import WorldState
 from ..wrappers import ForecastingModule
-from .bench_sim import _idle_action
 from .forecasting import PROTOCOLS, OpenLoopScorer, sample_means
 from .summary import SummaryRow, summarize, write_summary
 
@@ -58,7 +57,7 @@ def run_episode(task: EpisodeTask, predictors: Mapping[str, Predictor]) -> list[
     env = BevEnv(task.scenario, **task.env_kwargs)
     module = ForecastingModule.for_env(env, predictors)
     scorer = OpenLoopScorer()
-    action = _idle_action(env.action_space)
+    action = idle_action(env.action_space)
     timings: dict[str, dict[str, list[float]]] = {name: {} for name in predictors}
 
     def observe(obs: dict, info: dict) -> None:
