@@ -79,6 +79,23 @@ def _cmd_generate(args) -> int:
     return 0
 
 
+def _seed_list(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds must be comma-separated integers, got {text!r}") from None
+
+
+def _cmd_gallery(args) -> int:
+    from .town.gallery import draw_gallery
+    from .town.splits import map_seeds
+
+    seeds = args.seeds if args.seeds is not None else map_seeds(args.split, args.count)
+    draw_gallery(seeds, args.out, tile_px=args.tile_px, columns=args.columns)
+    print(f"{len(seeds)} maps drawn to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bevenv", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -97,6 +114,15 @@ def build_parser() -> argparse.ArgumentParser:
     rollout.add_argument("--seed", type=int, default=0)
     rollout.add_argument("--out", default="runs/rollout")
     rollout.set_defaults(func=_cmd_rollout)
+
+    gallery = sub.add_parser("gallery", help="draw generated Town maps as one contact sheet (PNG)")
+    gallery.add_argument("--seeds", type=_seed_list, default=None, help="comma-separated map seeds (default: the first --count of --split)")
+    gallery.add_argument("--split", choices=["train", "val", "test"], default="train")
+    gallery.add_argument("--count", type=int, default=12)
+    gallery.add_argument("--tile-px", type=int, default=256)
+    gallery.add_argument("--columns", type=int, default=None)
+    gallery.add_argument("--out", default="runs/town_gallery.png")
+    gallery.set_defaults(func=_cmd_gallery)
 
     gen = sub.add_parser("generate", help="rollouts to a sharded, resumable dataset on disk")
     gen.add_argument("--scenarios", type=_scenario_list, default=list(SCENARIOS), help=f"comma-separated, default all: {all_scenarios}")

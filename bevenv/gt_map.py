@@ -158,14 +158,15 @@ class RoadGeometry:
             for a, b in _chunk_bounds(len(lane.center))
         ]
         drivable = np.zeros(raster.shape, np.uint8)
-        cv2.fillPoly(drivable, [raster.fixed_point(p) for p in polygons], 1, cv2.LINE_8, shift=2)
+        for polygon in polygons:  # one call per polygon: a single call fills by parity, so overlaps would be holes
+            cv2.fillPoly(drivable, [raster.fixed_point(polygon)], 1, cv2.LINE_8, shift=2)
         # Close cracks (up to ~1 m) where two lanes meet at slightly different widths or
         # headings; real gaps between roads are wider.
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
         drivable = cv2.morphologyEx(drivable, cv2.MORPH_CLOSE, kernel)
         # Pave the slivers that lanes crossing a junction leave between them (a few m^2);
         # real islands (a roundabout's centre, the racetrack's infield) are far larger.
-        _fill_small_holes(drivable, raster)
+        fill_small_holes(drivable, raster)
 
         markings = _deduplicated_markings(lanes, raster)
         boundaries = _drivable_boundaries(drivable, raster, spacing)
@@ -308,7 +309,7 @@ def _deduplicated_markings(lanes: list[LaneSample], raster: _Raster) -> list[Mar
 MAX_HOLE_AREA = 20.0  # m^2
 
 
-def _fill_small_holes(drivable: np.ndarray, raster: _Raster) -> None:
+def fill_small_holes(drivable: np.ndarray, raster: _Raster) -> None:
     """Fill holes under MAX_HOLE_AREA in place."""
     contours, hierarchy = cv2.findContours(drivable, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     if hierarchy is None:

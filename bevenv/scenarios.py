@@ -51,6 +51,8 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("Racetrack", "racetrack-v0", {"duration": 30}),
         Scenario("Exit", "exit-v0", {"duration": 20}),
         Scenario("UTurn", "u-turn-v0", {"duration": 15}),
+        # Generated road networks; the map seed comes from highway_config or reset options.
+        Scenario("Town", "bevenv.town.sim:TownSimEnv", {"duration": 60}),
     )
 }
 

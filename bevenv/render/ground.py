@@ -39,7 +39,7 @@ class _Strokes:
         return [self.shapes[i] for i in np.flatnonzero(hit)]
 
 
-def _dashes(points: np.ndarray) -> list[np.ndarray]:
+def dashes(points: np.ndarray) -> list[np.ndarray]:
     dense = polyline.densify(points, 0.5)
     s = polyline.arc_length(dense)
     return [dense[a:b] for a, b in polyline.runs((s % DASH_PERIOD) < DASH_LENGTH) if b - a >= 2]
@@ -71,7 +71,7 @@ class GroundCanvas:
         self._geometry = geometry
         solid = [c for m in geometry.markings if m.solid for c in _chunks(m.points)]
         self._solid = _Strokes(solid)
-        self._dashed = _Strokes([d for m in geometry.markings if not m.solid for d in _dashes(m.points)])
+        self._dashed = _Strokes([d for m in geometry.markings if not m.solid for d in dashes(m.points)])
         self._zebra = _Strokes([bar for c in geometry.crossings for bar in _zebra_bars(c)])
         size = int(round(2 * half_size / resolution))
         self.image = np.empty((size, size, 3), np.uint8)
