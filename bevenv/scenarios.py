@@ -53,6 +53,8 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("UTurn", "u-turn-v0", {"duration": 15}),
         # Generated road networks; the map seed comes from highway_config or reset options.
         Scenario("Town", "bevenv.town.sim:TownSimEnv", {"duration": 60}),
+        # Held-out maps for evaluation: episode seed s drives on the s-th test-split map.
+        Scenario("TownTest", "bevenv.town.sim:TownSimEnv", {"duration": 60, "map_split": "test"}),
     )
 }
 

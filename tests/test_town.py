@@ -289,3 +289,18 @@ def test_gallery_draws_a_contact_sheet(tmp_path):
     assert cv2.imread(str(out)).shape == sheet.shape
     tile = sheet[4:100, 4:100]
     assert (np.abs(tile.astype(int) - palette.GRASS).max(axis=-1) > 10).mean() > 0.05  # roads are drawn
+
+
+def test_town_test_scenario_sweeps_the_test_maps():
+    import gymnasium as gym
+
+    from bevenv.town.splits import map_seeds, split_of
+
+    env = gym.make("bevenv/TownTest-v0", image_size=(64, 32))
+    drawn = []
+    for seed in (0, 1, 0):
+        env.reset(seed=seed)
+        drawn.append(env.unwrapped.simulator.town_map.map_seed)
+    assert drawn == [map_seeds("test")[0], map_seeds("test")[1], map_seeds("test")[0]]
+    assert all(split_of(s) == "test" for s in drawn)
+    env.close()

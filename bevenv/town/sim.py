@@ -24,6 +24,7 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from ..gt_map import CrossingSite, LaneKey
 from .network import TownConfig, TownMap, generate_network
+from .splits import map_seeds
 from .traffic import SPEED_FACTORS, RoutePlanner, TownAggressive, TownDefensive, TownIDM, TownRoad
 from .validity import spawn_interval
 
@@ -41,6 +42,9 @@ class TownSimEnv(AbstractEnv):
                             "features_range": {"x": [-600, 600], "y": [-600, 600], "vx": [-20, 20], "vy": [-20, 20]}},
             "action": {"type": "DiscreteMetaAction", "longitudinal": True, "lateral": True, "target_speeds": [0, 4, 8, 12, 16]},
             "map_seed": 0,
+            # "train" / "val" / "test": every reset(seed=s) drives on map map_seeds(split)[s],
+            # so an evaluation over episode seeds sweeps that split's maps.
+            "map_split": None,
             "town": {},  # TownConfig fields: what maps may contain
             "duration": 60,  # s
             "vehicles_density": 8.0,  # vehicles per km of road lane (junctions and ramps left out)
@@ -68,6 +72,9 @@ class TownSimEnv(AbstractEnv):
         if unknown:
             raise ValueError(f"unknown reset option(s) {unknown}; accepted: {list(_RESET_OPTIONS)}")
         self._episode_map_seed = (options or {}).get("map_seed", None)
+        if self._episode_map_seed is None and self.config["map_split"] is not None and seed is not None:
+            seeds = map_seeds(self.config["map_split"])
+            self._episode_map_seed = int(seeds[seed % len(seeds)])
         return super().reset(seed=seed, options=options)
 
     def _reset(self) -> None:
