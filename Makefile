@@ -22,6 +22,8 @@ run: setup
 	@echo "bevenv: no trained stack yet -- evaluating the non-learned baselines"
 	$(BEVENV) eval --scenarios Highway,Roundabout,Intersection --predictors constant_velocity,lane_following \
 		--episodes 3 --steps 150 --workers 2 --out runs/main
+	$(BEVENV) eval --closed-loop --scenarios Highway,Roundabout,Intersection --predictors constant_velocity,lane_following \
+		--latency none,300 --episodes 3 --steps 150 --workers 2 --out runs/main/closed_loop
 
 test: setup
 	$(PY) -m pytest

@@ -37,6 +37,10 @@ def _names(text: str) -> list[str]:
 
 
 def _cmd_eval(args) -> int:
+    if args.closed_loop:
+        from .eval.closed_loop import run_closed_loop_command
+
+        return run_closed_loop_command(args)
     from .eval.runner import evaluate
     from .eval.summary import format_table
 
@@ -96,6 +100,12 @@ def _cmd_gallery(args) -> int:
     return 0
 
 
+def _cmd_video(args) -> int:
+    from .eval.video import run_video_command
+
+    return run_video_command(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bevenv", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -151,7 +161,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="who drives the ego: highway-env's IDM/MOBIL (default) or the IDLE meta-action")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.add_argument("--no-figures", dest="figures", action="store_false", help="skip the forecast figure per scenario")
+    from .eval.closed_loop import add_closed_loop_arguments
+
+    add_closed_loop_arguments(ev)
     ev.set_defaults(func=_cmd_eval)
+
+    from .eval.video import add_video_arguments
+
+    video = sub.add_parser("video", help="an mp4 of one closed-loop episode: cameras, forecasts and the chosen plan")
+    add_video_arguments(video)
+    video.set_defaults(func=_cmd_video)
     return parser
 
 

@@ -1,0 +1,165 @@
+"""The ego's route as a planner sees it: lane centerlines ahead, in the ego frame.
+
+:class:`RouteProvider` (or the one-shot :func:`route_observation`) reads where the ego is
+going from the simulator's road network: the lane it is on (its target lane while a lane
+change runs) and the lanes beside it, each followed along the ego's navigation route (or,
+without one, the straightest continuation) for ``length`` metres, resampled every
+``spacing`` metres from ``back`` metres behind the ego. This is the ego's own mission
+knowledge (nuPlan hands planners their route the same way); it says nothing about other
+vehicles. Lane geometry comes from the episode's :class:`~bevenv.gt_map.RoadGeometry`,
+sampled once per episode, so a step costs a few projections and array cuts.
+
+``obs["route"]`` layout: ``paths`` (3, P, 2) float32 for [the lane LANE_LEFT goes to, the
+current lane, the lane LANE_RIGHT goes to]; ``valid`` (3,) bool; ``speed_limit`` (m/s of the
+current lane, NaN when unknown); ``spacing`` and ``back`` (m).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ... import frames
+
+ROUTE_POINTS = 128
+ROUTE_SPACING = 1.0  # m
+ROUTE_BACK = 4.0  # m behind the ego's projection
+MAX_SEGMENTS = 8
+
+
+def _arc(points: np.ndarray) -> np.ndarray:
+    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]
+
+
+def _heading(points: np.ndarray, at_end: bool) -> float:
+    d = points[-1] - points[-2] if at_end else points[1] - points[0]
+    return float(np.arctan2(d[1], d[0]))
+
+
+class RouteProvider:
+    """Builds ``obs["route"]`` each step; caches the episode's lane samples."""
+
+    def __init__(self, points: int = ROUTE_POINTS, spacing: float = ROUTE_SPACING, back: float = ROUTE_BACK):
+        self.points, self.spacing, self.back = points, spacing, back
+        self._geometry = None
+        self._lanes: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _lane(self, key) -> tuple[np.ndarray, np.ndarray] | None:
+        return self._lanes.get(key)
+
+    def _refresh(self, geometry) -> None:
+        if geometry is not self._geometry:
+            self._geometry = geometry
+            self._lanes = {tuple(s.key): (np.asarray(s.center, np.float64), _arc(np.asarray(s.center, np.float64)))
+                           for s in geometry.lanes}
+
+    def __call__(self, env) -> dict:
+        base = env.unwrapped
+        self._refresh(base.geometry)
+        sim = base.simulator
+        ego = sim.vehicle
+        network = sim.road.network
+        key = tuple(getattr(ego, "target_lane_index", None) or ego.lane_index)
+        route = list(getattr(ego, "route", None) or [])
+        count = len(network.graph[key[0]][key[1]])
+        keys = [(key[0], key[1], key[2] + d) if 0 <= key[2] + d < count else None for d in (-1, 0, 1)]
+        to_ego = frames.world_to_ego_matrix(np.asarray(ego.position, np.float64), float(ego.heading))
+        paths = np.zeros((3, self.points, 2), np.float32)
+        valid = np.zeros(3, bool)
+        for i, k in enumerate(keys):
+            if k is None or k not in self._lanes:
+                continue
+            world = self._path(network, k, route, np.asarray(ego.position, np.float64))
+            if world is not None:
+                paths[i] = frames.apply(to_ego, world)
+                valid[i] = True
+        limit = getattr(network.get_lane(key), "speed_limit", None)
+        return {"paths": paths, "valid": valid, "speed_limit": float(limit) if limit is not None else float("nan"),
+                "spacing": self.spacing, "back": self.back}
+
+    # ------------------------------------------------------------------ one lane
+    def _path(self, network, key, route, position) -> np.ndarray | None:
+        lane = network.get_lane(key)
+        s0 = float(lane.local_coordinates(position)[0])
+        need = self.back + self.spacing * (self.points - 1)
+        pieces, start = [], s0 - self.back
+        length_so_far = 0.0
+        for _ in range(MAX_SEGMENTS):
+            center, arc = self._lanes[key]
+            lo = np.searchsorted(arc, max(start, 0.0))
+            hi = np.searchsorted(arc, max(start, 0.0) + need - length_so_far) + 2  # only what is needed
+            part = center[lo:hi]
+            if start < 0 and not pieces:  # before the lane's start: extend it backwards
+                direction = center[1] - center[0]
+                direction /= max(np.linalg.norm(direction), 1e-9)
+                part = np.vstack([center[0] + start * direction, part])
+            if pieces and len(part) and np.linalg.norm(part[0] - pieces[-1][-1]) < 1e-6:
+                part = part[1:]
+            if len(part):
+                pieces.append(part)
+                length_so_far = float(_arc(np.vstack(pieces))[-1])
+            if length_so_far >= need:
+                break
+            nxt = self._successor(network, key, route)
+            if nxt is None:
+                break
+            key, start = nxt, 0.0
+        pts = np.vstack(pieces) if pieces else np.zeros((0, 2))
+        if len(pts) < 2:
+            return None
+        arc = _arc(pts)
+        keep = np.r_[True, np.diff(arc) > 1e-6]
+        pts, arc = pts[keep], arc[keep]
+        if len(pts) < 2:
+            return None
+        s = np.arange(self.points) * self.spacing
+        out = np.stack([np.interp(s, arc, pts[:, 0]), np.interp(s, arc, pts[:, 1])], -1)
+        beyond = s > arc[-1]
+        if beyond.any():  # a dead end: continue straight
+            direction = pts[-1] - pts[-2]
+            direction /= max(np.linalg.norm(direction), 1e-9)
+            out[beyond] = pts[-1] + (s[beyond] - arc[-1])[:, None] * direction
+        return out
+
+    def _successor(self, network, key, route):
+        a, b, i = key
+        nexts = network.graph.get(b, {})
+        if not nexts:
+            return None
+        next_to, next_id = None, None
+        for r in route:
+            if r[0] == b and r[1] in nexts:
+                next_to, next_id = r[1], r[2]
+                break
+        center, _ = self._lanes[key]
+        end, end_heading = center[-1], _heading(center, True)
+        if next_to is None:  # no route: the straightest continuation
+            def turn(c):
+                lanes = [self._lanes.get((b, c, j)) for j in range(len(nexts[c]))]
+                lanes = [l for l in lanes if l is not None]
+                if not lanes:
+                    return np.inf
+                return abs(frames.wrap_angle(_heading(lanes[0][0], False) - end_heading))
+            next_to = min(nexts, key=turn)
+        count = len(nexts[next_to])
+        if next_id is None or not 0 <= next_id < count:
+            if count == len(network.graph[a][b]) and i < count:
+                next_id = i
+            else:
+                starts = [self._lanes[(b, next_to, j)][0][0] for j in range(count) if (b, next_to, j) in self._lanes]
+                next_id = int(np.argmin([np.linalg.norm(p - end) for p in starts])) if starts else 0
+        nkey = (b, next_to, next_id)
+        return nkey if nkey in self._lanes else None
+
+
+def route_observation(env, provider: RouteProvider | None = None) -> dict:
+    """``obs["route"]`` for the env's current state (a fresh provider unless one is given)."""
+    return (provider or RouteProvider())(env)
+
+
+def straight_route(lane_width: float = 4.0, points: int = ROUTE_POINTS, spacing: float = ROUTE_SPACING,
+                   back: float = ROUTE_BACK) -> dict:
+    """The fallback without a road network: straight lanes at -w, 0, +w along the ego's heading."""
+    y = np.arange(points) * spacing - back
+    paths = np.stack([np.stack([np.full(points, x), y], -1) for x in (-lane_width, 0.0, lane_width)]).astype(np.float32)
+    return {"paths": paths, "valid": np.array([True, True, True]), "speed_limit": float("nan"),
+            "spacing": spacing, "back": back}
