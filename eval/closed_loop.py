@@ -42,7 +42,7 @@ from ..types import Forecast
 from ..world import WorldState
 from ..wrappers import ForecastingModule
 from .metrics.closed_loop import METRICS, STATISTICS, EpisodeTrace, box_corners, closed_loop_metrics, episode_collisions
-from .runner import RESULTS_FILE, _rewrite, append_records, read_records, resolve_predictors
+from .runner import RESULTS_FILE, _rewrite, append_records, read_records, resolve_named, resolve_predictors
 from .summary import CI_METHOD, _json_value, mean_ci95
 
 NO_PREDICTOR = "none"  # the planner drives without forecasts (a control: what forecasts buy)
@@ -452,15 +452,9 @@ def _run_tasks(tasks: list[ClosedLoopTask], predictors: dict, planners: dict, wo
 
 
 def _resolve_planners(planners: Sequence[str | Planner]) -> dict[str, Planner]:
-    out: dict[str, Planner] = {}
-    for p in planners:
-        planner = make_planner(p) if isinstance(p, str) else p
-        name = p if isinstance(p, str) else planner.name
-        if name in out:
-            raise ValueError(f"planner {name!r} is listed twice")
-        if name == REFERENCE and not planner.autopilot:
-            raise ValueError(f"the planner name {REFERENCE!r} is kept for the privileged reference")
-        out[name] = planner
+    out = resolve_named(planners, make_planner, "planner")
+    if REFERENCE in out and not out[REFERENCE].autopilot:
+        raise ValueError(f"the planner name {REFERENCE!r} is kept for the privileged reference")
     return out
 
 

@@ -163,15 +163,21 @@ def load_for_resume(path: Path, max_steps: int, env_kwargs: dict) -> list[dict]:
 
 
 # ---------------------------------------------------------------------- the run
-def resolve_predictors(predictors: Sequence[str | Predictor]) -> dict[str, Predictor]:
-    """Names are made from the registry; instances are used as given, keyed by their name."""
-    out: dict[str, Predictor] = {}
-    for p in predictors:
-        predictor = make_predictor(p) if isinstance(p, str) else p
-        name = p if isinstance(p, str) else predictor.name
+def resolve_named(items: Sequence, make, kind: str) -> dict:
+    """Names are made from a registry (``make``); instances are used as given, keyed by
+    their name. A name listed twice is refused."""
+    out = {}
+    for item in items:
+        obj = make(item) if isinstance(item, str) else item
+        name = item if isinstance(item, str) else obj.name
         if name in out:
-            raise ValueError(f"predictor {name!r} is listed twice")
-        out[name] = predictor
+            raise ValueError(f"{kind} {name!r} is listed twice")
+        out[name] = obj
+    return out
+
+
+def resolve_predictors(predictors: Sequence[str | Predictor]) -> dict[str, Predictor]:
+    out = resolve_named(predictors, make_predictor, "predictor")
     if not out:
         raise ValueError("no predictors given")
     return out

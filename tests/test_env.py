@@ -24,9 +24,9 @@ def test_check_env(env_id):
 
 
 _DIGEST = """
-import hashlib, gymnasium as gym, numpy as np, bevenv
-env = gym.make("bevenv/Intersection-v0", depth=True)
-obs, _ = env.reset(seed=7)
+import hashlib, sys, gymnasium as gym, numpy as np, bevenv
+env = gym.make(sys.argv[1], depth=True)
+obs, _ = env.reset(seed=7, options=eval(sys.argv[2]))
 h = hashlib.sha256()
 def add(o):
     for k in sorted(o):
@@ -39,11 +39,12 @@ print(h.hexdigest())
 """
 
 
-def test_same_seed_same_bytes_in_fresh_processes():
+@pytest.mark.parametrize("env_id, options", [("bevenv/Intersection-v0", None), ("bevenv/Town-v0", {"map_seed": 19})])
+def test_same_seed_same_bytes_in_fresh_processes(env_id, options):
     digests = set()
     for hash_seed in ("1", "2"):
         env = dict(os.environ, PYTHONHASHSEED=hash_seed)
-        out = subprocess.run([sys.executable, "-c", _DIGEST], capture_output=True, text=True, env=env, check=True)
+        out = subprocess.run([sys.executable, "-c", _DIGEST, env_id, repr(options)], capture_output=True, text=True, env=env, check=True)
         digests.add(out.stdout.strip().splitlines()[-1])
     assert len(digests) == 1
 

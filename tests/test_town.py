@@ -213,31 +213,6 @@ def test_town_passes_check_env_and_renders():
     env.close()
 
 
-_OBS_DIGEST = """
-import hashlib, numpy as np
-from bevenv.env import BevEnv
-from bevenv.scenarios import Scenario
-env = BevEnv(Scenario("Town", "bevenv.town.sim:TownSimEnv", {"duration": 60}), depth=True)
-obs, _ = env.reset(seed=4, options={"map_seed": 19})
-h = hashlib.sha256()
-def add(o):
-    for k in sorted(o):
-        add(o[k]) if isinstance(o[k], dict) else h.update(np.ascontiguousarray(o[k]).tobytes())
-add(obs)
-for _ in range(15):
-    obs, *_ = env.step(1)
-    add(obs)
-print(h.hexdigest())
-"""
-
-
-def test_same_seeds_same_bytes_in_fresh_processes():
-    digests = set()
-    for hash_seed in ("1", "2"):
-        out = subprocess.run([sys.executable, "-c", _OBS_DIGEST], capture_output=True, text=True, check=True,
-                             env=dict(os.environ, PYTHONHASHSEED=hash_seed))
-        digests.add(out.stdout.strip().splitlines()[-1])
-    assert len(digests) == 1
 
 
 def _paint_hits(obs, hits, size):
