@@ -168,6 +168,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .eval.video import add_video_arguments
 
+    from .agents.perception.cli import add_commands as add_perception_commands
+
+    add_perception_commands(sub)  # train-map, eval-map, bench-map, bev-figure
+
     video = sub.add_parser("video", help="an mp4 of one closed-loop episode: cameras, forecasts and the chosen plan")
     add_video_arguments(video)
     video.set_defaults(func=_cmd_video)
