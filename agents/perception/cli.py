@@ -177,18 +177,3 @@ def add_commands(sub) -> None:
     fi.add_argument("--no-predictions", action="store_true", help="draw only the GT map")
     fi.add_argument("--out", default="docs/figures/bev_pca.png")
     fi.set_defaults(func=_cmd_figure)
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="bevenv", description=__doc__)
-    add_commands(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except ValueError as err:
-        print(f"bevenv: error: {err}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())
