@@ -62,6 +62,20 @@ def _cmd_eval(args) -> int:
     return 0
 
 
+def _cmd_paper_table(args) -> int:
+    from .eval.prediction_table import TablePlan, build, command_line, format_table, run_reference, write_markdown
+
+    plan = TablePlan(train=args.train, test=args.test, configs=tuple(args.configs), setups=tuple(args.setups),
+                     seeds=args.seeds, headline=args.headline, steps=args.steps, max_minutes=args.max_minutes,
+                     out=args.out, threads=args.threads)
+    reference = run_reference(plan, progress=not args.quiet)
+    results = build(plan, progress=not args.quiet)
+    print(format_table(results, reference, "all"))
+    if args.doc:
+        print(f"table written to {write_markdown(results, reference, plan, args.doc, command_line())}")
+    return 0
+
+
 def _image_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
@@ -170,7 +184,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .agents.perception.cli import add_commands as add_perception_commands
 
-    add_perception_commands(sub)  # train-map, eval-map, bench-map, bev-figure
+    add_perception_commands(sub)  # train-map, eval-map, bench-map, cache-features, bev-figure
+
+    from .agents.predictors.hivt.cli import add_commands as add_predictor_commands
+
+    add_predictor_commands(sub)  # train-predictor
+
+    table = sub.add_parser("paper-table", help="the paper's table: train and score every map model x map setup (resumable)")
+    table.add_argument("--train", default="data/pred_train", help="prediction training split (with features/<config>/)")
+    table.add_argument("--test", default="data/pred_test", help="held-out split (with features/<config>/)")
+    table.add_argument("--configs", type=_names, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"])
+    table.add_argument("--setups", type=_names, default=["gt-map", "baseline", "unc", "bev"])
+    table.add_argument("--seeds", type=int, default=3, help="training seeds for the --headline config's rows")
+    table.add_argument("--headline", default="maptr")
+    table.add_argument("--steps", type=int, default=3000)
+    table.add_argument("--max-minutes", type=float, default=5.0, help="CPU minutes per training run at most")
+    table.add_argument("--threads", type=int, default=1)
+    table.add_argument("--out", default="runs/paper_table")
+    table.add_argument("--doc", default="docs/prediction_table.md", help="write the markdown table here")
+    table.add_argument("--quiet", action="store_true")
+    table.set_defaults(func=_cmd_paper_table)
 
     video = sub.add_parser("video", help="an mp4 of one closed-loop episode: cameras, forecasts and the chosen plan")
     add_video_arguments(video)

@@ -212,6 +212,13 @@ class FrameDataset:
     def __len__(self) -> int:
         return len(self._index)
 
+    def episodes(self) -> list[tuple[str, list[int]]]:
+        """(shard file, its frame indices in order) for every episode."""
+        out: dict[int, list[int]] = {}
+        for i, (k, _) in enumerate(self._index):
+            out.setdefault(k, []).append(i)
+        return [(self.files[k], rows) for k, rows in out.items()]
+
     def _load_shard(self, k: int) -> dict[str, np.ndarray]:
         with np.load(self.root / self.files[k]) as z:
             return {name: z[name] for name in z.files}

@@ -105,6 +105,20 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_features(args) -> int:
+    from .features import FeatureSpec, cache_features
+
+    if args.out is not None and len(args.data) > 1:
+        raise ValueError("--out takes one --data folder; leave it out to write DATA/features/<checkpoint name>")
+    for data in args.data:
+        out = Path(data) / "features" / Path(args.checkpoint).stem if args.out is None else Path(args.out)
+        spec = FeatureSpec(checkpoint=str(args.checkpoint), sample_stride=args.sample_stride,
+                           score_threshold=args.score_threshold, max_elements=args.max_elements)
+        path = cache_features(data, out, spec, threads=args.threads, progress=not args.quiet)
+        print(f"features: {path}")
+    return 0
+
+
 def _cmd_figure(args) -> int:
     from .figure import bev_figure
 
@@ -115,7 +129,7 @@ def _cmd_figure(args) -> int:
 
 
 def add_commands(sub) -> None:
-    """Register train-map, eval-map, bench-map and bev-figure on an argparse sub-parser set."""
+    """Register train-map, eval-map, bench-map, cache-features and bev-figure on an argparse sub-parser set."""
     names = ",".join(CONFIG_NAMES)
     tr = sub.add_parser("train-map", help="train a map-BEV model (MapTR / MapTRv2 / StreamMapNet style) on a generated dataset")
     tr.add_argument("--config", choices=CONFIG_NAMES, required=True)
@@ -167,6 +181,17 @@ def add_commands(sub) -> None:
     be.add_argument("--out", default=None, help="write the rows as JSON here")
     be.set_defaults(func=_cmd_bench)
 
+    fe = sub.add_parser("cache-features", help="run a map model over a prediction dataset and save its BEV and decoded map per sampled frame")
+    fe.add_argument("--checkpoint", required=True)
+    fe.add_argument("--data", type=_paths, required=True, help="dataset folder(s) from `bevenv generate --stride 1`")
+    fe.add_argument("--out", default=None, help="default: DATA/features/<checkpoint name> (one --data only)")
+    fe.add_argument("--sample-stride", type=int, default=2, help="keep every n-th frame with full history and future")
+    fe.add_argument("--score-threshold", type=float, default=0.3)
+    fe.add_argument("--max-elements", type=int, default=40)
+    fe.add_argument("--threads", type=int, default=1)
+    fe.add_argument("--quiet", action="store_true")
+    fe.set_defaults(func=_cmd_features)
+
     fi = sub.add_parser("bev-figure", help="the paper's BEV picture: PCA of the BEV features, GT map drawn over")
     fi.add_argument("--checkpoints", type=_paths, required=True, help="one panel per checkpoint")
     fi.add_argument("--data", type=_paths, default=None, help="take the frame from this dataset (else roll out the env)")
@@ -177,3 +202,19 @@ def add_commands(sub) -> None:
     fi.add_argument("--no-predictions", action="store_true", help="draw only the GT map")
     fi.add_argument("--out", default="docs/figures/bev_pca.png")
     fi.set_defaults(func=_cmd_figure)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry point (``python -m bevenv.agents.perception.cli``)."""
+    parser = argparse.ArgumentParser(prog="bevenv", description=__doc__)
+    add_commands(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ValueError as err:
+        print(f"bevenv: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -19,10 +19,8 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import time
 from dataclasses import asdict, dataclass
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +29,7 @@ from tqdm import tqdm
 
 from bevenv.types import MapClass
 
+from ..training import batch_indices, cut_log, stop_on_sigterm, warmup_cosine
 from .checkpoint import FORMAT, export_weights, load_checkpoint, save_atomic
 from .config import MapModelConfig
 from .data import MapFrames, collate
@@ -62,28 +61,7 @@ class TrainOptions:
     ped_repeat: int = 1  # frames with a ped crossing appear this many times per epoch (class balancing)
 
     def lr_at(self, step: int) -> float:
-        if step < self.warmup:
-            return self.lr * (step + 1) / self.warmup
-        t = (step - self.warmup) / max(1, self.steps - self.warmup)
-        return self.lr * (self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(t, 1.0))))
-
-
-@lru_cache(maxsize=4)
-def _epoch_perm(n: int, seed: int, epoch: int) -> np.ndarray:
-    g = torch.Generator().manual_seed(seed * 100_003 + epoch)
-    return torch.randperm(n, generator=g).numpy()
-
-
-def batch_indices(n: int, step: int, batch_size: int, seed: int, pool: np.ndarray | None = None) -> list[int]:
-    """The frames of step ``step``: consecutive slices of one permutation per epoch of
-    ``pool`` (frame indices, repeats allowed; default every frame once)."""
-    size = n if pool is None else len(pool)
-    out = []
-    for j in range(step * batch_size, (step + 1) * batch_size):
-        epoch, pos = divmod(j, size)
-        k = int(_epoch_perm(size, seed, epoch)[pos])
-        out.append(k if pool is None else int(pool[k]))
-    return out
+        return warmup_cosine(step, self.lr, self.warmup, self.steps, self.min_lr_ratio)
 
 
 def sampling_pool(frames: MapFrames, ped_repeat: int) -> np.ndarray | None:
@@ -146,20 +124,6 @@ def compute_loss(model: MapModel, criterion: SetCriterion, batch: dict, cfg: Map
     return loss, logs
 
 
-def _stop_on_sigterm() -> dict:
-    """A SIGTERM (``kill PID``) stops training after the current step, checkpoint written."""
-    import signal
-    import threading
-
-    flag = {"stop": False}
-    if threading.current_thread() is threading.main_thread():
-        def handler(signum, frame):
-            flag["stop"] = True
-
-        signal.signal(signal.SIGTERM, handler)
-    return flag
-
-
 def _needs_depth(cfg: MapModelConfig) -> bool:
     return cfg.pv2bev == "lss" and cfg.depth_supervision and cfg.loss.depth > 0
 
@@ -174,17 +138,6 @@ def init_from(model: MapModel, path, prefixes: tuple[str, ...] | None = None) ->
     model.load_state_dict(take, strict=False)
     groups = sorted({k.split(".")[0] for k in take})
     return {"from": str(path), "loaded": len(take), "of": len(own), "modules": groups, "prefixes": list(prefixes) if prefixes else None}
-
-
-def _cut_log(path: Path, step: int) -> None:
-    if not path.exists():
-        return
-    with open(path, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, LOG_FIELDS)
-        w.writeheader()
-        w.writerows(rows)
 
 
 def train(cfg: MapModelConfig, train_roots, out_dir, options: TrainOptions = TrainOptions(), val_root=None,
@@ -214,7 +167,7 @@ def train(cfg: MapModelConfig, train_roots, out_dir, options: TrainOptions = Tra
         opt.load_state_dict(ckpt["optimizer"])
         step, train_seconds = int(ckpt["step"]), float(ckpt["train_seconds"])
         torch.set_rng_state(ckpt["rng"])
-        _cut_log(log_path, step)
+        cut_log(log_path, step, LOG_FIELDS)
         init_info = ckpt.get("init")
     elif init is not None:
         init_info = init_from(model, init, init_prefixes)
@@ -232,8 +185,8 @@ def train(cfg: MapModelConfig, train_roots, out_dir, options: TrainOptions = Tra
         from torch.utils.tensorboard import SummaryWriter  # needs the tensorboard package
 
         writer = SummaryWriter(str(out_dir / "tb"))
-    new_log = not log_path.exists()
-    log_file = open(log_path, "a", newline="")
+    new_log = step == 0 or not log_path.exists()  # a fresh run starts a fresh log
+    log_file = open(log_path, "w" if new_log else "a", newline="")
     log = csv.DictWriter(log_file, LOG_FIELDS)
     if new_log:
         log.writeheader()
@@ -244,7 +197,7 @@ def train(cfg: MapModelConfig, train_roots, out_dir, options: TrainOptions = Tra
                      "rng": torch.get_rng_state(), "command": command, "init": init_info}, ckpt_path)
 
     model.train()
-    sigterm = _stop_on_sigterm()
+    sigterm = stop_on_sigterm()
     bar = tqdm(total=options.steps, initial=step, desc=f"train-map {cfg.name}", unit="step", disable=not progress)
     stopped_for_time = False
     try:

@@ -1,9 +1,12 @@
-"""Predictors that need no training; importing this package registers them by name.
+"""The built-in predictors; importing this package registers them by name.
 
 - ``constant_velocity``: :class:`ConstantVelocityPredictor`
 - ``ctra``: :class:`CTRAPredictor` (constant turn rate and acceleration)
 - ``lane_following``: :class:`LaneFollowingPredictor` (rides the given map's centerlines)
+- ``hivt``: the trained HiVT-style predictor (:mod:`.hivt`), from a checkpoint
 """
+
+from . import hivt  # noqa: F401  (registers "hivt"; torch is imported only when one is made)
 
 from .kinematic import ConstantVelocityPredictor, CTRAPredictor
 from .lane_following import LaneFollowingPredictor

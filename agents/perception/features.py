@@ -1,0 +1,138 @@
+"""Save a map model's outputs over a generated dataset, for training predictors on them.
+
+As in the paper (and Gu et al., CVPR 2024), the map model is trained first; then it runs
+over every episode of a prediction dataset and its outputs are stored: the BEV grid
+(float16) and the decoded vector map with scores and per-vertex Laplace scales. Those three
+things feed every predictor setup (``baseline``, ``unc``, ``bev``) without running the
+map model again.
+
+The model runs exactly as it does in the environment loop (:class:`.runtime.MapPerception`):
+memory reset at the episode's start, and temporal configs encode *every* frame in order so
+their memory is what it would be at 10 Hz; single-frame configs encode only the sampled
+frames. One output shard per dataset shard, written atomically, so an interrupted run
+resumes with the shards still missing. A manifest records the checkpoint and options, and a
+run with different ones into the same folder is refused.
+
+Sampled frames are the ones a predictor can be trained and scored on: a full 2 s history
+behind them and the full 3 s future ahead (``sample_steps``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from bevenv.dataset import MANIFEST, FrameDataset, write_atomic
+from bevenv.types import FUTURE_STEPS, HISTORY_STEPS, CameraFrame
+
+from .runtime import MapPerception
+
+FEATURES_FORMAT = "bevenv-map-features/1"
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    checkpoint: str
+    sample_stride: int = 2  # keep every n-th eligible frame
+    score_threshold: float = 0.3  # decoded elements kept (MapTR's scores are sigmoid/softmax)
+    max_elements: int = 40  # decoded elements stored per frame, best first
+
+    def __post_init__(self):
+        if self.sample_stride < 1:
+            raise ValueError(f"sample_stride must be >= 1, got {self.sample_stride}")
+        if not 0.0 <= self.score_threshold < 1.0:
+            raise ValueError(f"score_threshold must be in [0, 1), got {self.score_threshold}")
+
+
+def sample_steps(steps: np.ndarray, stride: int) -> np.ndarray:
+    """Indices of the frames with a full history behind and a full future ahead.
+
+    ``steps`` are the env steps of a shard's frames (consecutive when generated with
+    stride 1). A frame at step s qualifies when s >= HISTORY_STEPS - 1 and the episode
+    reaches s + FUTURE_STEPS; every ``stride``-th qualifying frame is kept.
+    """
+    steps = np.asarray(steps)
+    if len(steps) > 1 and np.any(np.diff(steps) != 1):
+        raise ValueError("prediction datasets need every step (generate with --stride 1)")
+    last = steps[-1] if len(steps) else -1
+    ok = np.flatnonzero((steps >= HISTORY_STEPS - 1) & (steps + FUTURE_STEPS <= last))
+    return ok[:: stride]
+
+
+def _pad_maps(maps, max_elements: int, num_points: int) -> dict[str, np.ndarray]:
+    s = len(maps)
+    out = {
+        "map_points": np.zeros((s, max_elements, num_points, 2), np.float32),
+        "map_scale": np.zeros((s, max_elements, num_points, 2), np.float16),
+        "map_classes": np.zeros((s, max_elements), np.int64),
+        "map_scores": np.zeros((s, max_elements), np.float32),
+        "map_mask": np.zeros((s, max_elements), bool),
+    }
+    for i, vmap in enumerate(maps):
+        m = min(vmap.num_elements, max_elements)
+        out["map_points"][i, :m] = vmap.points[:m]
+        out["map_scale"][i, :m] = vmap.laplace_scale[:m]
+        out["map_classes"][i, :m] = vmap.classes[:m]
+        out["map_scores"][i, :m] = vmap.scores[:m]
+        out["map_mask"][i, :m] = True
+    return out
+
+
+def episode_features(perception: MapPerception, frames: FrameDataset, indices: list[int],
+                     spec: FeatureSpec) -> dict[str, np.ndarray]:
+    """Run the map model over one episode's frames (dataset indices, in order)."""
+    shard = [frames[i] for i in indices]
+    steps = np.array([f["step"] for f in shard])
+    keep = sample_steps(steps, spec.sample_stride)
+    wanted = set(keep.tolist())
+    perception.reset()
+    bevs, maps = [], []
+    run_every_frame = perception.cfg.temporal_model
+    for j, frame in enumerate(shard):
+        if not run_every_frame and j not in wanted:
+            continue
+        cams = CameraFrame(images=frame["images"], intrinsics=frame["intrinsics"], cam_to_ego=frame["cam_to_ego"],
+                           names=tuple(str(k) for k in range(len(frame["intrinsics"]))))
+        bev = perception.encode(cams, frame["ego_pose"])
+        if j in wanted:
+            bevs.append(bev.astype(np.float16))
+            maps.append(perception.decode(bev))
+    num_points = shard[0]["map_points"].shape[1]
+    out = {"frame": keep.astype(np.int64), "step": steps[keep].astype(np.int64),
+           "bev": np.stack(bevs) if bevs else np.zeros((0, perception.cfg.channels, perception.cfg.bev_h,
+                                                       perception.cfg.bev_w), np.float16)}
+    out.update(_pad_maps(maps, spec.max_elements, num_points))
+    return out
+
+
+def _check_or_write_manifest(out_dir: Path, manifest: dict) -> None:
+    path = out_dir / MANIFEST
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old != manifest:
+            raise ValueError(f"{out_dir} holds features made with {old}, not {manifest}; use another --out")
+        return
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(manifest, indent=1))
+
+
+def cache_features(data_root: str | Path, out_dir: str | Path, spec: FeatureSpec, threads: int = 1,
+                   progress: bool = True) -> Path:
+    """Write ``out_dir/<shard>.npz`` for every shard of ``data_root``; skip the ones done."""
+    frames = FrameDataset(data_root, cache_shards=1)
+    perception = MapPerception(spec.checkpoint, score_threshold=spec.score_threshold, threads=threads,
+                               max_elements=spec.max_elements)
+    out_dir = Path(out_dir)
+    ckpt = perception.checkpoint
+    _check_or_write_manifest(out_dir, {
+        "format": FEATURES_FORMAT, "config": perception.cfg.name, "checkpoint_step": int(ckpt.get("step", 0)),
+        "data": str(Path(data_root)), **asdict(spec),
+    })
+    todo = [(name, rows) for name, rows in frames.episodes() if not (out_dir / name).exists()]
+    for name, rows in tqdm(todo, desc=f"features {perception.name}", unit="episode", disable=not progress):
+        write_atomic(out_dir / name, episode_features(perception, frames, rows, spec))
+    return out_dir

@@ -1,0 +1,97 @@
+"""Typed configuration of the HiVT-style predictor and its four map setups.
+
+==========  ==================================================================
+setup       what the agent-map part of the local encoder sees
+==========  ==================================================================
+gt-map      the privileged GT vector map (lane segments; an upper bound)
+baseline    the map model's decoded vector map
+unc         the decoded map plus each vertex's Laplace scale as lane features
+bev         no vector map: agent-BEV attention over ViT-style BEV patches
+==========  ==================================================================
+
+The small default (embedding 64, one layer per stage) trains on a 2-core CPU; the paper's
+HiVT-64 has more layers (``temporal_layers=4``, ``global_layers=3``) and its BEV attention
+the sizes of the paper's Table 6 (``PAPER_BEV_ATTENTION``). The patch size is counted in
+BEV cells (rows along y, columns along x): (6, 3) cuts the 60 x 30 CPU grid into the
+same 10 x 10 patches as the paper's (20, 10) on its 200 x 100 grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+SETUPS = ("gt-map", "baseline", "unc", "bev")
+MAP_SETUPS = ("gt-map", "baseline", "unc")  # the ones that read a vector map
+NUM_MAP_CLASSES = 4  # bevenv.types.MapClass
+
+# Table 6 of the paper: (patch size in cells on its grid, MLP dim, depth, heads, head dim)
+PAPER_BEV_ATTENTION = {
+    "maptr": dict(patch=(20, 10), mlp_dim=512, depth=6, heads=16, head_dim=64, lr=5e-4, weight_decay=1e-4),
+    "maptrv2": dict(patch=(20, 10), mlp_dim=64, depth=6, heads=16, head_dim=64, lr=3.5e-4, weight_decay=1e-2),
+    "maptrv2-cl": dict(patch=(20, 20), mlp_dim=64, depth=4, heads=12, head_dim=32, lr=3.5e-4, weight_decay=1e-2),
+    "streammapnet": dict(patch=(10, 5), mlp_dim=128, depth=6, heads=16, head_dim=64, lr=3.5e-4, weight_decay=1e-3),
+}
+
+
+@dataclass(frozen=True)
+class HivtConfig:
+    setup: str = "baseline"
+    embed_dim: int = 64
+    heads: int = 4
+    dropout: float = 0.1
+    local_radius: float = 50.0  # m: agent-agent and agent-lane neighbourhoods (HiVT's 50 m)
+    temporal_layers: int = 1
+    global_layers: int = 1
+    lane_points: int = 10  # each map element resampled to this many vertices (lane_points - 1 segments)
+    lane_neighbors: int = 48  # the nearest lane segments (within local_radius) each agent attends to
+    # bev setup: the map model's BEV grid and the agent-BEV attention
+    bev_channels: int = 64
+    bev_size: tuple[int, int] = (60, 30)  # rows (y), columns (x)
+    x_range: tuple[float, float] = (-15.0, 15.0)
+    y_range: tuple[float, float] = (-30.0, 30.0)
+    patch: tuple[int, int] = (6, 3)  # cells per patch: rows, columns
+    bev_depth: int = 1
+    bev_heads: int = 4
+    bev_mlp_dim: int = 128
+
+    def __post_init__(self):
+        if self.setup not in SETUPS:
+            raise ValueError(f"setup must be one of {list(SETUPS)}, got {self.setup!r}")
+        if self.embed_dim % self.heads or self.embed_dim % self.bev_heads:
+            raise ValueError(f"embed_dim {self.embed_dim} must be divisible by heads ({self.heads}, {self.bev_heads})")
+        rows, cols = self.bev_size
+        if rows % self.patch[0] or cols % self.patch[1]:
+            raise ValueError(f"patch {self.patch} must tile the BEV grid {self.bev_size} (rows, columns)")
+        if self.lane_points < 2:
+            raise ValueError(f"lane_points must be >= 2, got {self.lane_points}")
+
+    @property
+    def uses_map(self) -> bool:
+        return self.setup in MAP_SETUPS
+
+    @property
+    def uses_bev(self) -> bool:
+        return self.setup == "bev"
+
+    @property
+    def lane_features(self) -> int:
+        """Per-segment inputs: segment vector and midpoint (2 + 2), plus 4 Laplace scales for ``unc``."""
+        return 8 if self.setup == "unc" else 4
+
+    @property
+    def num_patches(self) -> int:
+        return (self.bev_size[0] // self.patch[0]) * (self.bev_size[1] // self.patch[1])
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "HivtConfig":
+        known = {f.name for f in fields(HivtConfig)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown HivtConfig fields {sorted(unknown)}; accepted: {sorted(known)}")
+        return HivtConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+    def replace(self, **changes) -> "HivtConfig":
+        return replace(self, **changes)

@@ -1,0 +1,68 @@
+"""The HiVT-style predictor: local encoder -> (agent-lane | agent-BEV) -> global interactor -> decoder.
+
+Map setups (:mod:`.config`) change only the agent-map part: ``gt-map``, ``baseline`` and
+``unc`` run agent-lane attention over vector-map segments; ``bev`` replaces it with
+agent-BEV attention whose output is concatenated with the agent-agent (temporal) embedding
+and linearly projected, as in the paper's Sec. 3.1.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from bevenv.types import FUTURE_STEPS, HISTORY_STEPS, NUM_MODES
+
+from .bev_attention import AgentBevAttention
+from .config import HivtConfig
+from .decoder import MultimodalDecoder
+from .embedding import to_ego, to_local
+from .global_interactor import GlobalInteractor
+from .local_encoder import AgentAgentEncoder, AgentLaneEncoder, TemporalEncoder
+from .scene import Scene
+
+
+class HivtModel(nn.Module):
+    def __init__(self, cfg: HivtConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.agent_agent = AgentAgentEncoder(cfg)
+        self.temporal = TemporalEncoder(cfg, HISTORY_STEPS)
+        if cfg.uses_bev:
+            self.agent_bev = AgentBevAttention(cfg)
+            self.fuse_bev = nn.Linear(2 * cfg.embed_dim, cfg.embed_dim)
+        else:
+            self.agent_lane = AgentLaneEncoder(cfg)
+        self.interactor = GlobalInteractor(cfg)
+        self.decoder = MultimodalDecoder(cfg, NUM_MODES, FUTURE_STEPS)
+
+    def forward(self, scene: Scene) -> dict[str, torch.Tensor]:
+        """Decoder outputs in each agent's frame (see :func:`to_ego_frame`)."""
+        cos, sin = torch.cos(scene.heading), torch.sin(scene.heading)
+        steps = self.agent_agent(scene, cos, sin)
+        local = self.temporal(steps, scene.valid)
+        now = scene.xy[:, :, -1]
+        if self.cfg.uses_bev:
+            if scene.bev is None:
+                raise ValueError("the bev setup needs scene.bev (the map model's BEV grid)")
+            local = self.fuse_bev(torch.cat([local, self.agent_bev(scene.bev, now, cos, sin)], -1))
+        else:
+            local = self.agent_lane(local, scene, cos, sin)
+        glob = self.interactor(local, now, scene.heading, scene.present)
+        return self.decoder(local, glob)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+def future_in_agent_frame(scene: Scene) -> torch.Tensor:
+    """(B, N, F, 2) ground-truth futures relative to each agent's position and heading now."""
+    cos, sin = torch.cos(scene.heading), torch.sin(scene.heading)
+    rel = scene.future - scene.xy[:, :, -1:, :]
+    return to_local(rel, cos[:, :, None], sin[:, :, None])
+
+
+def to_ego_frame(loc: torch.Tensor, scene: Scene) -> torch.Tensor:
+    """(B, N, K, F, 2) agent-frame trajectories -> the ego frame."""
+    cos, sin = torch.cos(scene.heading)[:, :, None, None], torch.sin(scene.heading)[:, :, None, None]
+    return to_ego(loc, cos, sin) + scene.xy[:, :, None, -1:, :]

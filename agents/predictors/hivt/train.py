@@ -1,0 +1,151 @@
+"""``bevenv train-predictor``: train the HiVT-style predictor for one map setup, on a CPU.
+
+Deterministic and resumable like ``train-map`` (:mod:`bevenv.agents.training`): the batch
+of step s is a function of (seed, s); ``<out>/checkpoint.pt`` (model, optimizer, step,
+training seconds, RNG state, config, options) is written atomically every ``ckpt_every``
+steps and at the end, and a run finding one continues from it. ``<out>/log.csv`` holds one
+row per ``log_every`` steps. AdamW with warm-up and cosine decay, as HiVT.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from ...perception.checkpoint import save_atomic
+from ...training import batch_indices, cut_log, stop_on_sigterm, warmup_cosine
+from .config import HivtConfig
+from .data import Sample, training_scene
+from .losses import prediction_loss
+from .model import HivtModel, future_in_agent_frame
+from .scene import collate
+
+FORMAT = "bevenv-predictor/1"
+LOG_FIELDS = ["step", "lr", "loss", "reg", "cls", "sec_per_step", "train_minutes"]
+
+
+@dataclass(frozen=True)
+class PredictorTrainOptions:
+    steps: int = 3000
+    batch_size: int = 32
+    lr: float = 5e-4  # HiVT's
+    weight_decay: float = 1e-4  # HiVT's
+    warmup: int = 100
+    min_lr_ratio: float = 0.02
+    grad_clip: float = 5.0
+    seed: int = 0
+    threads: int = 1
+    ckpt_every: int = 500
+    log_every: int = 50
+    max_minutes: float | None = None
+
+
+def load_predictor_checkpoint(path: str | Path) -> dict:
+    ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a bevenv predictor checkpoint (format {FORMAT})")
+    return ckpt
+
+
+def model_from_checkpoint(path_or_ckpt) -> tuple[HivtModel, HivtConfig, dict]:
+    ckpt = path_or_ckpt if isinstance(path_or_ckpt, dict) else load_predictor_checkpoint(path_or_ckpt)
+    cfg = HivtConfig.from_dict(ckpt["config"])
+    model = HivtModel(cfg)
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["model"].items()})
+    model.eval()
+    return model, cfg, ckpt
+
+
+def train_predictor(cfg: HivtConfig, samples: list[Sample], out_dir: str | Path,
+                    options: PredictorTrainOptions = PredictorTrainOptions(), *, perception: str | None = None,
+                    command: str = "", progress: bool = True) -> dict:
+    """Train on ``samples`` (those with at least one agent to learn from); returns a summary."""
+    pool = [s for s in samples if s.train_mask.any()]
+    if not pool:
+        raise ValueError("no sample has an agent to train on (present now, in range, with a future)")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path, log_path = out_dir / "checkpoint.pt", out_dir / "log.csv"
+    torch.set_num_threads(max(1, options.threads))
+    torch.manual_seed(options.seed)
+    model = HivtModel(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=options.lr, weight_decay=options.weight_decay)
+    step, train_seconds = 0, 0.0
+    if ckpt_path.exists():
+        ckpt = load_predictor_checkpoint(ckpt_path)
+        budget_free = lambda d: {k: v for k, v in d.items() if k != "max_minutes"}  # a budget, not a hyperparameter
+        if ckpt["config"] != cfg.to_dict() or budget_free(ckpt["train"]) != budget_free(asdict(options)):
+            raise ValueError(f"{ckpt_path} was trained with another config or options; use another --out")
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        step, train_seconds = int(ckpt["step"]), float(ckpt["train_seconds"])
+        torch.set_rng_state(ckpt["rng"])
+        cut_log(log_path, step, LOG_FIELDS)
+    new_log = step == 0 or not log_path.exists()
+    log_file = open(log_path, "w" if new_log else "a", newline="")
+    log = csv.DictWriter(log_file, LOG_FIELDS)
+    if new_log:
+        log.writeheader()
+    scenes = [training_scene(s, cfg) for s in pool]
+
+    def save():
+        save_atomic({"format": FORMAT, "config": cfg.to_dict(), "train": asdict(options), "model": model.state_dict(),
+                     "optimizer": opt.state_dict(), "step": step, "train_seconds": train_seconds,
+                     "rng": torch.get_rng_state(), "perception": perception, "command": command,
+                     "num_samples": len(pool)}, ckpt_path)
+
+    model.train()
+    sigterm = stop_on_sigterm()
+    bar = tqdm(total=options.steps, initial=step, desc=f"train-predictor {cfg.setup}", unit="step", disable=not progress)
+    stopped_for_time = False
+    try:
+        while step < options.steps and not sigterm["stop"]:
+            if options.max_minutes is not None and train_seconds >= 60.0 * options.max_minutes:
+                stopped_for_time = True
+                break
+            t0 = time.perf_counter()
+            lr = warmup_cosine(step, options.lr, options.warmup, options.steps, options.min_lr_ratio)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            batch = collate([scenes[i] for i in batch_indices(len(scenes), step, options.batch_size, options.seed)])
+            losses = prediction_loss(model(batch), future_in_agent_frame(batch), batch.future_valid, batch.target)
+            opt.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), options.grad_clip)
+            opt.step()
+            dt = time.perf_counter() - t0
+            train_seconds += dt
+            step += 1
+            bar.update()
+            bar.set_postfix(loss=f"{losses['total'].item():.3f}")
+            if step % options.log_every == 0 or step == options.steps:
+                log.writerow({"step": step, "lr": f"{lr:.3g}", "loss": f"{losses['total'].item():.5f}",
+                              "reg": f"{losses['reg'].item():.5f}", "cls": f"{losses['cls'].item():.5f}",
+                              "sec_per_step": f"{dt:.4f}", "train_minutes": f"{train_seconds / 60:.2f}"})
+                log_file.flush()
+            if step % options.ckpt_every == 0:
+                save()
+    finally:
+        save()
+        bar.close()
+        log_file.close()
+    summary = {"setup": cfg.setup, "perception": perception, "steps": step, "train_minutes": train_seconds / 60.0,
+               "stopped_for_time": stopped_for_time, "interrupted": sigterm["stop"], "num_samples": len(pool),
+               "parameters": model.num_parameters()}
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def export(out_dir: str | Path, dst: str | Path, half: bool = True, **extra) -> Path:
+    """A weights-only copy of a training checkpoint (no optimizer), fp16 by default."""
+    ckpt = load_predictor_checkpoint(Path(out_dir) / "checkpoint.pt")
+    state = {k: (v.half() if half and v.is_floating_point() else v.clone()) for k, v in ckpt["model"].items()}
+    keep = ("format", "config", "train", "step", "train_seconds", "perception", "command", "num_samples")
+    save_atomic({**{k: ckpt[k] for k in keep}, "model": state, **extra}, dst)
+    return dst

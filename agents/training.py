@@ -1,0 +1,68 @@
+"""What every training loop here shares: the schedule, deterministic batches, stopping, logs.
+
+- :func:`warmup_cosine`: linear warm-up then cosine decay to ``min_ratio`` of the peak.
+- :func:`batch_indices`: the items of step s are a function of (seed, s), one fixed
+  permutation per epoch, so a resumed run sees exactly the batches it would have.
+- :func:`stop_on_sigterm`: ``kill PID`` stops after the current step, checkpoint written.
+- :func:`cut_log`: on resume the CSV log is cut back to the checkpoint's step.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def warmup_cosine(step: int, lr: float, warmup: int, steps: int, min_ratio: float) -> float:
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    t = (step - warmup) / max(1, steps - warmup)
+    return lr * (min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * min(t, 1.0))))
+
+
+@lru_cache(maxsize=4)
+def _epoch_perm(n: int, seed: int, epoch: int) -> np.ndarray:
+    g = torch.Generator().manual_seed(seed * 100_003 + epoch)
+    return torch.randperm(n, generator=g).numpy()
+
+
+def batch_indices(n: int, step: int, batch_size: int, seed: int, pool: np.ndarray | None = None) -> list[int]:
+    """The items of step ``step``: consecutive slices of one permutation per epoch of
+    ``pool`` (item indices, repeats allowed; default every item once)."""
+    size = n if pool is None else len(pool)
+    out = []
+    for j in range(step * batch_size, (step + 1) * batch_size):
+        epoch, pos = divmod(j, size)
+        k = int(_epoch_perm(size, seed, epoch)[pos])
+        out.append(k if pool is None else int(pool[k]))
+    return out
+
+
+def stop_on_sigterm() -> dict:
+    """A flag set by SIGTERM (``kill PID``): loops stop after the current step."""
+    import signal
+    import threading
+
+    flag = {"stop": False}
+    if threading.current_thread() is threading.main_thread():
+        def handler(signum, frame):
+            flag["stop"] = True
+
+        signal.signal(signal.SIGTERM, handler)
+    return flag
+
+
+def cut_log(path: Path, step: int, fields: list[str]) -> None:
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
+        w.writerows(rows)
