@@ -47,6 +47,7 @@ def _cmd_eval(args) -> int:
     result = evaluate(
         args.scenarios, args.predictors, episodes=args.episodes, seed=args.seed, steps=args.steps,
         workers=args.workers, out=args.out, progress=not args.quiet, env_kwargs={"ego": args.ego},
+        perception=args.perception, map_source=args.map_source,
     )
     print(format_table(result.summary))
     print(f"results in {result.out_dir}/: results.jsonl, summary.json, summary.csv")
@@ -57,8 +58,23 @@ def _cmd_eval(args) -> int:
         predictors = resolve_predictors(args.predictors)
         for scenario in args.scenarios:
             path = forecast_figure(scenario, predictors, result.out_dir / "figures" / f"{scenario}.png",
-                                   seed=args.seed, env_kwargs={"ego": args.ego})
+                                   seed=args.seed, env_kwargs={"ego": args.ego}, perception=args.perception,
+                                   map_source=args.map_source)
             print(f"figure: {path}")
+    return 0
+
+
+def _cmd_bench_stack(args) -> int:
+    import json
+
+    from .eval.bench_stack import format_stack_bench, run_stack_bench, stack_figure
+
+    rows = [run_stack_bench(c, args.data, scenes=args.scenes, warmup=args.warmup, threads=args.threads,
+                            progress=not args.quiet) for c in args.map_checkpoints]
+    print(format_stack_bench(rows))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(rows, indent=1))
+    print(f"rows: {args.out}; figure: {stack_figure(rows, args.figure)}")
     return 0
 
 
@@ -189,6 +205,17 @@ def build_parser() -> argparse.ArgumentParser:
     from .agents.predictors.hivt.cli import add_commands as add_predictor_commands
 
     add_predictor_commands(sub)  # train-predictor
+
+    stack = sub.add_parser("bench-stack", help="the runtime claim: decode path vs direct (BEV) path, per stage, batch 1")
+    stack.add_argument("--map-checkpoints", type=_names, default=["checkpoints/maptr.pt"], help="comma-separated map models")
+    stack.add_argument("--data", default="data/pred_test", help="a `bevenv generate --stride 1` dataset: the scenes")
+    stack.add_argument("--scenes", type=int, default=100)
+    stack.add_argument("--warmup", type=int, default=10)
+    stack.add_argument("--threads", type=int, default=1)
+    stack.add_argument("--out", default="runs/bench_stack.json")
+    stack.add_argument("--figure", default="docs/figures/runtime.png", help="the runtime-scaling figure")
+    stack.add_argument("--quiet", action="store_true")
+    stack.set_defaults(func=_cmd_bench_stack)
 
     table = sub.add_parser("paper-table", help="the paper's table: train and score every map model x map setup (resumable)")
     table.add_argument("--train", default="data/pred_train", help="prediction training split (with features/<config>/)")

@@ -117,10 +117,16 @@ def available_predictors() -> list[str]:
 
 
 def make_predictor(name: str, **kwargs) -> Predictor:
+    """A predictor by registry name; ``"name:ARG"`` passes ARG as the factory's first argument
+    (e.g. ``"hivt:checkpoints/hivt-bev-maptr.pt"``, a checkpoint), so command lines can name one."""
     names = available_predictors()
+    name, _, arg = name.partition(":")
     if name not in _REGISTRY:
         raise ValueError(f"unknown predictor {name!r}; available: {', '.join(names)}")
-    predictor = _REGISTRY[name](**kwargs)
+    try:
+        predictor = _REGISTRY[name](arg, **kwargs) if arg else _REGISTRY[name](**kwargs)
+    except TypeError as err:
+        raise ValueError(f"predictor {name!r} does not take {'argument ' + repr(arg) if arg else 'these arguments'}: {err}") from None
     if not isinstance(predictor, Predictor):
         raise ValueError(f"predictor factory {name!r} returned {type(predictor).__name__}, not a bevenv Predictor")
     unknown = set(predictor.requires) - set(INPUTS)

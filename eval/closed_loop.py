@@ -42,7 +42,8 @@ from ..types import Forecast
 from ..world import WorldState
 from ..wrappers import ForecastingModule
 from .metrics.closed_loop import METRICS, STATISTICS, EpisodeTrace, box_corners, closed_loop_metrics, episode_collisions
-from .runner import RESULTS_FILE, _rewrite, append_records, read_records, resolve_named, resolve_predictors
+from .runner import (RESULTS_FILE, _rewrite, append_records, load_perception, read_records, resolve_named,
+                     resolve_predictors, stack_label)
 from .summary import CI_METHOD, _json_value, mean_ci95
 
 NO_PREDICTOR = "none"  # the planner drives without forecasts (a control: what forecasts buy)
@@ -154,6 +155,13 @@ class EgoTracer:
 
 
 # ---------------------------------------------------------------------- one episode
+def closed_loop_label(predictor: str, perception=None, map_source: str = "gt") -> str:
+    """Records' name of a predictor; "no forecasts" and the reference have no perception."""
+    if predictor in (NO_PREDICTOR, REFERENCE_PREDICTOR):
+        return predictor
+    return stack_label(predictor, perception, map_source)
+
+
 @dataclass(frozen=True)
 class ClosedLoopTask:
     scenario: str
@@ -173,29 +181,7 @@ class ClosedLoopTask:
     @property
     def label(self) -> str:
         """The predictor as records name it: with a perception module, ``name@perception``."""
-        return stack_label(self.predictor, self.perception, self.map_source)
-
-
-def stack_label(predictor: str, perception=None, map_source: str = "gt") -> str:
-    if perception is None or predictor in (NO_PREDICTOR, REFERENCE_PREDICTOR):
-        return predictor
-    name = Path(perception).stem if isinstance(perception, (str, Path)) else getattr(perception, "name", type(perception).__name__)
-    return f"{predictor}@{name}" if map_source == "perception" else f"{predictor}@{name}:gt-map"
-
-
-_PERCEPTION_CACHE: dict[str, object] = {}
-
-
-def load_perception(perception):
-    """A Perception from a checkpoint path (cached per process, one torch thread) or as given."""
-    if perception is None or not isinstance(perception, (str, Path)):
-        return perception
-    key = str(perception)
-    if key not in _PERCEPTION_CACHE:
-        from ..agents.perception.runtime import MapPerception
-
-        _PERCEPTION_CACHE[key] = MapPerception(key, threads=1)
-    return _PERCEPTION_CACHE[key]
+        return closed_loop_label(self.predictor, self.perception, self.map_source)
 
 
 @dataclass
@@ -516,7 +502,7 @@ def evaluate_closed_loop(
         return ClosedLoopTask(scenario, i, seed + i, planner, predictor, latency, steps, env_kwargs, ref, sequential,
                               traces_dir, perception, map_source)
 
-    label = lambda pred: stack_label(pred, perception, map_source)
+    label = lambda pred: closed_loop_label(pred, perception, map_source)
 
     # Phase 1: the reference rollouts, whose progress the others are normalised by.
     ref_tasks = [task(s, i, REFERENCE, REFERENCE_PREDICTOR, "none") for s in scenarios for i in range(episodes)
@@ -573,7 +559,7 @@ def add_closed_loop_arguments(parser: argparse.ArgumentParser) -> None:
                        help="a slow stack runs one forecast at a time (else it is pipelined: one per step)")
     group.add_argument("--traces", action="store_true", help="also save each episode's arrays under <out>/traces/")
     group.add_argument("--perception", default=None,
-                       help="a perception checkpoint (e.g. checkpoints/maptrv2.pt) in front of the predictors")
+                       help="a map-model checkpoint (e.g. checkpoints/maptr.pt) run in front of the predictors (open and closed loop)")
     group.add_argument("--map-source", choices=["gt", "perception"], default=None,
                        help="the map predictors see (default: the perception module's when one is given)")
 

@@ -25,11 +25,16 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
 
 
 def forecast_figure(scenario: str, predictors: Mapping[str, Predictor], out_path: str | Path, seed: int = 0,
-                    step: int = 30, env_kwargs: dict | None = None) -> Path:
+                    step: int = 30, env_kwargs: dict | None = None, perception: str | None = None,
+                    map_source: str | None = None) -> Path:
     """One scene ``step`` steps into an episode: the camera mosaic, then one top-down panel
-    per predictor with its six modes (the most probable one darker) over the GT map."""
+    per predictor with its six modes (the most probable one darker) over the GT map.
+    ``perception`` (a map-model checkpoint) runs in front of the predictors as in the loop."""
+    from .runner import load_perception
+
     env = BevEnv(scenario, **(env_kwargs or {}))
-    module = ForecastingModule.for_env(env, predictors)
+    source = map_source or ("perception" if perception is not None else "gt")
+    module = ForecastingModule.for_env(env, predictors, load_perception(perception), source)
     action = idle_action(env.action_space)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -14,7 +14,7 @@ import json
 import multiprocessing
 import os
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -42,6 +42,8 @@ class EpisodeTask:
     predictors: tuple[str, ...]
     max_steps: int
     env_kwargs: dict = field(default_factory=dict)
+    perception: str | None = None  # a perception checkpoint, loaded once per process
+    map_source: str = "gt"
 
 
 @dataclass(frozen=True)
@@ -55,7 +57,7 @@ class EvalResult:
 def run_episode(task: EpisodeTask, predictors: Mapping[str, Predictor]) -> list[dict]:
     """Roll one episode out, forecast with every predictor each step, score, make records."""
     env = BevEnv(task.scenario, **task.env_kwargs)
-    module = ForecastingModule.for_env(env, predictors)
+    module = ForecastingModule.for_env(env, predictors, load_perception(task.perception), task.map_source)
     scorer = OpenLoopScorer()
     action = idle_action(env.action_space)
     timings: dict[str, dict[str, list[float]]] = {name: {} for name in predictors}
@@ -92,6 +94,30 @@ def run_episode(task: EpisodeTask, predictors: Mapping[str, Predictor]) -> list[
         }
         for name in predictors for protocol in PROTOCOLS
     ]
+
+
+def stack_label(predictor: str, perception=None, map_source: str = "gt") -> str:
+    """How records name a predictor behind a perception module: ``name@perception``
+    (``name@perception:gt-map`` when it is handed the GT map instead)."""
+    if perception is None:
+        return predictor
+    name = Path(perception).stem if isinstance(perception, (str, Path)) else getattr(perception, "name", type(perception).__name__)
+    return f"{predictor}@{name}" if map_source == "perception" else f"{predictor}@{name}:gt-map"
+
+
+_PERCEPTION_CACHE: dict[str, object] = {}
+
+
+def load_perception(perception):
+    """A Perception from a checkpoint path (cached per process, one torch thread) or as given."""
+    if perception is None or not isinstance(perception, (str, Path)):
+        return perception
+    key = str(perception)
+    if key not in _PERCEPTION_CACHE:
+        from ..agents.perception.runtime import MapPerception
+
+        _PERCEPTION_CACHE[key] = MapPerception(key, threads=1)
+    return _PERCEPTION_CACHE[key]
 
 
 # ---------------------------------------------------------------------- results file
@@ -227,27 +253,37 @@ def evaluate(
     workers: int = 1,
     out: str | Path = "runs/eval",
     env_kwargs: Mapping | None = None,
+    perception: str | None = None,
+    map_source: str | None = None,
     progress: bool = True,
 ) -> EvalResult:
     """Run (or resume) an open-loop evaluation; write results.jsonl, summary.json and summary.csv.
 
     ``predictors`` are registry names or Predictor instances (with ``workers > 1`` each
     worker gets a pickled copy). ``env_kwargs`` go to every BevEnv (e.g. ``image_size``).
+    ``perception`` (a map-model checkpoint) runs in front of the predictors, every step;
+    ``map_source`` ("perception", the default with one, or "gt") is the map they see, and
+    records name them ``<name>@<perception>``.
     """
+    if map_source is None:
+        map_source = "perception" if perception is not None else "gt"
+    if map_source == "perception" and perception is None:
+        raise ValueError("map_source='perception' needs a perception module (a checkpoint path)")
     for name, value in (("episodes", episodes), ("steps", steps), ("workers", workers)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
     scenarios = [get_scenario(s).name for s in scenarios]
     if not scenarios:
         raise ValueError("no scenarios given")
-    resolved = resolve_predictors(predictors)
+    resolved = {stack_label(name, perception, map_source): p for name, p in resolve_predictors(predictors).items()}
     env_kwargs = json.loads(json.dumps(dict(env_kwargs or {})))  # as it reads back from the file
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / RESULTS_FILE
     records = load_for_resume(path, steps, env_kwargs)
     done = {_episode_key(r) for r in records}
-    tasks = plan_tasks(scenarios, list(resolved), episodes, seed, steps, env_kwargs, done)
+    tasks = [replace(task, perception=None if perception is None else str(perception), map_source=map_source)
+             for task in plan_tasks(scenarios, list(resolved), episodes, seed, steps, env_kwargs, done)]
     with tqdm(total=len(tasks), desc="eval", unit="episode", disable=not progress) as bar:
         for new in _run_tasks(tasks, resolved, workers):
             append_records(path, new)

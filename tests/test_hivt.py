@@ -224,3 +224,57 @@ def test_training_resumes_to_the_same_weights_and_the_predictor_runs(pred_data, 
     assert forecast.trajectories.shape[1:] == (NUM_MODES, FUTURE_STEPS, 2)
     with pytest.raises(ValueError, match="BEV grid"):
         predictor.predict(smp.inputs(frozenset({"history"})))
+
+
+@pytest.fixture(scope="module")
+def bev_checkpoint(pred_data, tmp_path_factory):
+    root, features, cfg_map = pred_data
+    out = tmp_path_factory.mktemp("hivt")
+    cfg = HivtConfig(setup="bev", **{**SMALL, "bev_channels": cfg_map.channels, "bev_size": (cfg_map.bev_h, cfg_map.bev_w)})
+    train_predictor(cfg, load_samples(root, features, "bev"), out / "run", PredictorTrainOptions(steps=2, batch_size=2, warmup=1),
+                    progress=False)
+    return export(out / "run", out / "hivt-bev.pt")
+
+
+def test_prediction_figure_has_a_panel_per_checkpoint(pred_data, bev_checkpoint, tmp_path):
+    import cv2
+
+    from bevenv.agents.predictors.hivt.figure import prediction_figure
+
+    root, features, _ = pred_data
+    one = cv2.imread(str(prediction_figure([bev_checkpoint], root, features, [0], tmp_path / "one.png")))
+    two = cv2.imread(str(prediction_figure([bev_checkpoint] * 2, root, features, [0], tmp_path / "two.png")))
+    assert two.shape[1] > 2 * one.shape[1] - 10 and two.shape[0] == one.shape[0]
+    with pytest.raises(ValueError, match="out of range"):
+        prediction_figure([bev_checkpoint], root, features, [999], tmp_path / "bad.png")
+
+
+def test_bench_stack_times_both_paths_on_the_same_scenes(pred_data):
+    from bevenv.eval.bench_stack import format_stack_bench, run_stack_bench
+
+    root, _, _ = pred_data
+    row = run_stack_bench(str(root / "maptr-tiny.pt"), str(root), scenes=3, warmup=1, repeats=1, progress=False)
+    med = row["median_ms"]
+    assert med["direct"]["decode"] == 0.0 and med["decode"]["decode"] > 0.0
+    assert row["speedup"] == pytest.approx(med["decode"]["total"] / med["direct"]["total"])
+    assert len(row["scaling"]["by_agents"]["decode"]) == len(row["scaling"]["agents"])
+    assert "decode/direct" in format_stack_bench([row])
+    with pytest.raises(ValueError, match="frames"):
+        run_stack_bench(str(root / "maptr-tiny.pt"), str(root), scenes=10_000, progress=False)
+
+
+def test_paper_table_changes_and_targets_by_hand():
+    from bevenv.eval.prediction_table import format_table, target_checks
+
+    def record(fde):
+        return {"scores": {s: {"all": {"minADE_6": fde / 2, "minFDE_6": fde, "MR_6": 0.1, "n": 10}}
+                           for s in ("Town", "all scenarios")}}
+
+    results = {("maptr", "baseline"): [record(2.0)], ("maptr", "bev"): [record(1.5), record(1.7)]}
+    reference = {"constant_velocity": record(1.8)["scores"], "lane_following": record(1.0)["scores"]}
+    table = format_table(results, reference, "all")
+    assert "1.600 ± 0.100 (-20.0%)" in table  # mean and std over seeds, change against baseline
+    checks = "\n".join(target_checks(results, reference, ["Town"]))
+    assert "maptr baseline vs constant velocity, Town minFDE_6 (all): 2.000 vs 1.800 — MISSED" in checks
+    assert "maptr bev vs constant velocity, Town minFDE_6 (all): 1.600 vs 1.800 — met" in checks
+    assert "bev vs baseline, minFDE_6 (all): 1.600 vs 2.000 — met" in checks

@@ -38,11 +38,14 @@ def bev_pca(bev: np.ndarray) -> np.ndarray:
     return (img.reshape(h, w) * 255).astype(np.uint8)
 
 
-def draw_panel(bev: np.ndarray, grid: BevGrid, gt: VectorMap, pred: VectorMap | None, title: str) -> np.ndarray:
+def bev_canvas(bev: np.ndarray, grid: BevGrid, gt: VectorMap, pred: VectorMap | None = None):
+    """The PCA picture with the GT map (and the decoded one) drawn over it, and the function
+    that maps ego-frame metres to its pixels (cv2 fixed point, ``shift=2``) for more drawing."""
     h_px, w_px = int(round((grid.y1 - grid.y0) * PX_PER_M)), int(round((grid.x1 - grid.x0) * PX_PER_M))
     gray = cv2.resize(bev_pca(bev), (w_px, h_px), interpolation=cv2.INTER_NEAREST)
     img = cv2.cvtColor(gray, cv2.COLOR_GRAY2RGB)
     sx, sy = w_px / grid.w, h_px / grid.h
+
     def px(points):
         cols = (points[..., 0] - grid.x0) / grid.dx * sx
         rows = (grid.y1 - points[..., 1]) / grid.dy * sy
@@ -54,9 +57,20 @@ def draw_panel(bev: np.ndarray, grid: BevGrid, gt: VectorMap, pred: VectorMap | 
             cv2.polylines(img, [px(pts)], False, (255, 255, 255), 1, cv2.LINE_AA, shift=2)
     ego = px(np.array([[-1.0, -2.5], [1.0, -2.5], [1.0, 2.5], [-1.0, 2.5]]))
     cv2.fillPoly(img, [ego], (230, 80, 60), cv2.LINE_AA, shift=2)
-    bar = np.full((28, w_px, 3), 255, np.uint8)
+    return img, px
+
+
+def titled(img: np.ndarray, title: str) -> np.ndarray:
+    bar = np.full((28, img.shape[1], 3), 255, np.uint8)
     cv2.putText(bar, title, (4, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     return np.vstack([bar, img])
+
+
+def side_by_side(panels: list[np.ndarray], gap_px: int = 6) -> np.ndarray:
+    height = max(pn.shape[0] for pn in panels)
+    panels = [np.vstack([pn, np.full((height - pn.shape[0], pn.shape[1], 3), 255, np.uint8)]) for pn in panels]
+    gap = np.full((height, gap_px, 3), 255, np.uint8)
+    return np.hstack([x for pn in panels for x in (pn, gap)][:-1])
 
 
 def _frames_from_data(data, frame: int):
@@ -105,11 +119,8 @@ def bev_figure(checkpoints, out, data=None, frame: int = 0, scenario: str = "Int
         keep = np.isin(gt.classes, np.asarray(p.cfg.classes))
         g = VectorMap(gt.points[keep], gt.classes[keep], gt.instance_ids[keep])
         pred = p.decode(bev) if predictions else None
-        panels.append(draw_panel(bev, BevGrid.from_config(p.cfg), g, pred, f"{p.cfg.name} ({scen})"))
-    height = max(pn.shape[0] for pn in panels)
-    panels = [np.vstack([pn, np.full((height - pn.shape[0], pn.shape[1], 3), 255, np.uint8)]) for pn in panels]
-    gap = np.full((height, 6, 3), 255, np.uint8)
-    fig = np.hstack([x for pn in panels for x in (pn, gap)][:-1])
+        panels.append(titled(bev_canvas(bev, BevGrid.from_config(p.cfg), g, pred)[0], f"{p.cfg.name} ({scen})"))
+    fig = side_by_side(panels)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out), fig[..., ::-1])

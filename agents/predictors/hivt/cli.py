@@ -1,4 +1,4 @@
-"""CLI commands of the HiVT-style predictor: ``train-predictor`` (and the paper table's runs use its code)."""
+"""CLI commands of the HiVT-style predictor: ``train-predictor`` and ``prediction-figure``."""
 
 from __future__ import annotations
 
@@ -34,6 +34,21 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _cmd_figure(args) -> int:
+    from .figure import prediction_figure
+
+    print(f"figure: {prediction_figure(args.checkpoints, args.data, args.features, args.scenes, args.out)}")
+    return 0
+
+
+def _ints(text: str) -> list[int]:
+    return [int(v) for v in text.split(",") if v.strip()]
+
+
+def _paths(text: str) -> list[str]:
+    return [v.strip() for v in text.split(",") if v.strip()]
+
+
 def add_commands(sub) -> None:
     tr = sub.add_parser("train-predictor", help="train the HiVT-style predictor for one map setup on a prediction dataset")
     tr.add_argument("--setup", choices=SETUPS, required=True)
@@ -52,3 +67,11 @@ def add_commands(sub) -> None:
     tr.add_argument("--export", default=None, help="also write a small weights-only (fp16) checkpoint here")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_cmd_train)
+
+    fi = sub.add_parser("prediction-figure", help="the paper's prediction picture: BEV PCA, map, history, GT future, 6 modes")
+    fi.add_argument("--checkpoints", type=_paths, required=True, help="hivt checkpoints, one panel each")
+    fi.add_argument("--data", default="data/pred_test")
+    fi.add_argument("--features", default="data/pred_test/features/maptr", help="the BEV background (and decoded maps)")
+    fi.add_argument("--scenes", type=_ints, default=[0, 120, 300], help="indices among the scenes with scored agents")
+    fi.add_argument("--out", default="docs/figures/prediction.png")
+    fi.set_defaults(func=_cmd_figure)

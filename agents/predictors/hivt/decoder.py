@@ -3,7 +3,9 @@
 The global embedding is projected into one embedding per mode, fused with the agent's local
 embedding, and read out as K future positions with per-step Laplace scales, in the agent's
 frame (origin at its position now, x along its heading); mode logits come from the same
-fused embeddings.
+fused embeddings. Positions are read out as per-step offsets and accumulated, so a head of
+unit-scale outputs reaches the tens of metres a 3 s future spans without first growing its
+weights (HiVT reads positions out directly and trains far longer than a CPU budget allows).
 """
 
 from __future__ import annotations
@@ -37,6 +39,6 @@ class MultimodalDecoder(nn.Module):
         b, n, d = local.shape
         modes = self.per_mode(glob).view(b, n, self.modes, d)
         h = self.fuse(torch.cat([local[:, :, None].expand(-1, -1, self.modes, -1), modes], -1))
-        loc = self.loc(h).view(b, n, self.modes, self.future_steps, 2)
+        loc = self.loc(h).view(b, n, self.modes, self.future_steps, 2).cumsum(-2)  # per-step offsets, accumulated
         scale = F.elu(self.scale(h), alpha=1.0).view_as(loc) + 1.0 + MIN_SCALE
         return {"loc": loc, "scale": scale, "logits": self.pi(h).squeeze(-1)}

@@ -1,6 +1,7 @@
 """The HiVT-style predictor: local encoder -> (agent-lane | agent-BEV) -> global interactor -> decoder.
 
-Map setups (:mod:`.config`) change only the agent-map part: ``gt-map``, ``baseline`` and
+The decoder's trajectories are offsets from a constant-velocity anchor
+(:func:`constant_velocity_anchor`). Map setups (:mod:`.config`) change only the agent-map part: ``gt-map``, ``baseline`` and
 ``unc`` run agent-lane attention over vector-map segments; ``bev`` replaces it with
 agent-BEV attention whose output is concatenated with the agent-agent (temporal) embedding
 and linearly projected, as in the paper's Sec. 3.1.
@@ -49,10 +50,25 @@ class HivtModel(nn.Module):
         else:
             local = self.agent_lane(local, scene, cos, sin)
         glob = self.interactor(local, now, scene.heading, scene.present)
-        return self.decoder(local, glob)
+        out = self.decoder(local, glob)
+        out["loc"] = out["loc"] + constant_velocity_anchor(scene, cos, sin)[:, :, None]
+        return out
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
+
+
+def constant_velocity_anchor(scene: Scene, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """(B, N, F, 2) each agent's last displacement continued over the future, in its frame.
+
+    The decoder predicts offsets from this anchor rather than absolute positions: a
+    departure from HiVT that lets the small CPU budget go into learning turns, lanes and
+    interactions instead of first learning to extrapolate the speed.
+    """
+    disp = scene.xy[:, :, -1] - scene.xy[:, :, -2]
+    disp = disp * (scene.valid[:, :, -1] & scene.valid[:, :, -2])[..., None]
+    steps = torch.arange(1, FUTURE_STEPS + 1, dtype=disp.dtype)
+    return to_local(disp, cos, sin)[:, :, None, :] * steps[None, None, :, None]
 
 
 def future_in_agent_frame(scene: Scene) -> torch.Tensor:
