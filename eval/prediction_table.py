@@ -222,7 +222,7 @@ def write_markdown(results: dict, reference: dict, plan: TablePlan, path: str | 
         command,
         "```",
         "",
-        f"HiVT-style predictor (embedding 64), trained {plan.steps} steps of batch 32"
+        f"HiVT-style predictor (embedding 64), trained {plan.steps} steps of batch 16"
         + (f" or {plan.max_minutes:g} CPU minutes, whichever came first," if plan.max_minutes else ",")
         + f" on `{plan.train}`, scored on the held-out `{plan.test}` (the same frames and agents for every row:"
         " full 2 s history, full 3 s future, inside the 60 m x 30 m perception range). K = 6; MR at 2 m."

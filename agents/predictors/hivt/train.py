@@ -32,9 +32,9 @@ LOG_FIELDS = ["step", "lr", "loss", "reg", "cls", "sec_per_step", "train_minutes
 
 @dataclass(frozen=True)
 class PredictorTrainOptions:
-    steps: int = 3000
-    batch_size: int = 32
-    lr: float = 5e-4  # HiVT's
+    steps: int = 1000
+    batch_size: int = 16
+    lr: float = 1e-3  # HiVT's 5e-4 at batch 32 learns too slowly for a few CPU minutes
     weight_decay: float = 1e-4  # HiVT's
     warmup: int = 100
     min_lr_ratio: float = 0.02
