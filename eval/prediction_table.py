@@ -15,6 +15,7 @@ the ``all`` and ``ego`` protocols, and minFDE_6 per scenario.
 from __future__ import annotations
 
 import json
+import os
 import shlex
 import sys
 from dataclasses import dataclass, replace
@@ -31,6 +32,14 @@ from .metrics import open_loop_metrics
 METRICS = ("minADE_6", "minFDE_6", "MR_6")
 PAPER_ANCHOR = {"baseline": (0.4234, 0.8900, 0.0955), "bev": (0.3617, 0.7401, 0.0720)}  # nuScenes, HiVT + MapTR
 SCENARIO_LABELS = {"TownTest": "Town"}
+
+
+def _write_json(path: Path, obj) -> None:
+    """Atomically (several table builders may share a folder)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
 
 
 def scenario_label(name: str) -> str:
@@ -116,7 +125,7 @@ def run_one(plan: TablePlan, config: str | None, setup: str, seed: int, progress
     test = load_samples(plan.test, features(plan.test), setup)
     scores = means(score_samples(HivtPredictor(run_dir / "checkpoint.pt"), test, progress=progress, desc=f"{config} {setup}"))
     record = {"config": config, "setup": setup, "seed": seed, "train": summary, "scores": scores}
-    scores_path.write_text(json.dumps(record, indent=1))
+    _write_json(scores_path, record)
     return record
 
 
@@ -131,8 +140,7 @@ def run_reference(plan: TablePlan, progress: bool) -> dict:
     maps = gt_maps(plan.test, test)
     record = {name: means(score_samples(make_predictor(name), test, maps, progress, desc=name))
               for name in ("constant_velocity", "lane_following")}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(record, indent=1))
+    _write_json(path, record)
     return record
 
 
