@@ -32,6 +32,11 @@ from .metrics import open_loop_metrics
 METRICS = ("minADE_6", "minFDE_6", "MR_6")
 PAPER_ANCHOR = {"baseline": (0.4234, 0.8900, 0.0955), "bev": (0.3617, 0.7401, 0.0720)}  # nuScenes, HiVT + MapTR
 SCENARIO_LABELS = {"TownTest": "Town"}
+PREREQUISITES = (
+    "bevenv generate --scenarios Roundabout,Intersection,Town --episodes 30 --split train --steps 100 --stride 1 --out data/pred_train",
+    "bevenv generate --scenarios Roundabout,Intersection,TownTest --episodes 8 --split test --steps 100 --stride 1 --out data/pred_test",
+    "for m in maptr maptrv2 maptrv2-cl streammapnet; do bevenv cache-features --checkpoint checkpoints/$m.pt --data data/pred_test,data/pred_train; done",
+)
 
 
 def _write_json(path: Path, obj) -> None:
@@ -224,9 +229,10 @@ def write_markdown(results: dict, reference: dict, plan: TablePlan, path: str | 
         "# The paper's prediction table, in simulation",
         "",
         "Built by one command (resumable; the runs and their checkpoints are in "
-        f"`{plan.out}/`):",
+        f"`{plan.out}/`), after the prediction datasets and each map model's features exist:",
         "",
         "```bash",
+        *PREREQUISITES,
         command,
         "```",
         "",

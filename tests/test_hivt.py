@@ -278,3 +278,23 @@ def test_paper_table_changes_and_targets_by_hand():
     assert "maptr baseline vs constant velocity, Town minFDE_6 (all): 2.000 vs 1.800 — MISSED" in checks
     assert "maptr bev vs constant velocity, Town minFDE_6 (all): 1.600 vs 1.800 — met" in checks
     assert "bev vs baseline, minFDE_6 (all): 1.600 vs 2.000 — met" in checks
+
+
+def test_predictor_specs_pass_an_argument_or_say_why_not(bev_checkpoint):
+    assert make_predictor(f"hivt:{bev_checkpoint}").cfg.setup == "bev"
+    with pytest.raises(ValueError, match="does not take"):
+        make_predictor("constant_velocity:x")
+    with pytest.raises(ValueError, match="no hivt checkpoint"):
+        make_predictor("hivt:/nonexistent.pt")
+
+
+def test_open_loop_eval_runs_a_perception_module_and_names_the_stack(pred_data, bev_checkpoint, tmp_path):
+    from bevenv.eval.runner import evaluate
+
+    root, _, _ = pred_data
+    result = evaluate(["Intersection"], ["constant_velocity", f"hivt:{bev_checkpoint}"], episodes=1, steps=25,
+                      out=tmp_path, progress=False, env_kwargs={"image_size": [64, 32]},
+                      perception=str(root / "maptr-tiny.pt"))
+    names = {r["predictor"] for r in result.records}
+    assert names == {"constant_velocity@maptr-tiny", f"hivt:{bev_checkpoint}@maptr-tiny"}
+    assert all(r["timings_ms"]["encode"] > 0 for r in result.records)
