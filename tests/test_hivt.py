@@ -249,7 +249,7 @@ def test_prediction_figure_has_a_panel_per_checkpoint(pred_data, bev_checkpoint,
         prediction_figure([bev_checkpoint], root, features, [999], tmp_path / "bad.png")
 
 
-def test_bench_stack_times_both_paths_on_the_same_scenes(pred_data):
+def test_bench_stack_times_both_paths_on_the_same_scenes(pred_data, tmp_path):
     from bevenv.eval.bench_stack import format_stack_bench, run_stack_bench
 
     root, _, _ = pred_data
@@ -259,6 +259,12 @@ def test_bench_stack_times_both_paths_on_the_same_scenes(pred_data):
     assert row["speedup"] == pytest.approx(med["decode"]["total"] / med["direct"]["total"])
     assert len(row["scaling"]["by_agents"]["decode"]) == len(row["scaling"]["agents"])
     assert "decode/direct" in format_stack_bench([row])
+    import cv2
+
+    from bevenv.eval.bench_stack import stack_figure
+
+    fig = cv2.imread(str(stack_figure([row, row], tmp_path / "runtime.png")))
+    assert fig.shape[0] == 2 * 360 and fig.shape[1] == 2 * 520  # a row per config: agents | map elements
     with pytest.raises(ValueError, match="frames"):
         run_stack_bench(str(root / "maptr-tiny.pt"), str(root), scenes=10_000, progress=False)
 
