@@ -18,6 +18,7 @@ import json
 import os
 import shlex
 import sys
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
@@ -107,16 +108,60 @@ def _features(root: str, config: str) -> Path:
 
 
 def run_one(plan: TablePlan, config: str | None, setup: str, seed: int, progress: bool) -> dict:
-    """Train (or resume) one predictor and score it on the test split; cached in scores.json."""
+    """Train (or resume) one predictor and score it on the test split; cached in scores.json.
+    None when another builder holds the run."""
+    run_dir = Path(plan.out) / (config or "gt") / setup / f"seed{seed}"
+    scores_path = run_dir / "scores.json"
+    if scores_path.exists():
+        return json.loads(scores_path.read_text())
+    with _claim(run_dir) as mine:
+        if not mine:
+            return None  # another builder is training it
+        return _train_and_score(plan, config, setup, seed, run_dir, progress)
+
+
+def _alive(pid_text: str) -> bool:
+    try:
+        pid = int(pid_text)
+        os.kill(pid, 0)
+    except (ValueError, ProcessLookupError):
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return pid > 0
+
+
+@contextmanager
+def _claim(run_dir: Path):
+    """A lock file naming this process, so parallel builders never train the same run; a
+    lock whose process is gone (a crash) is taken over."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = run_dir / "running.lock"
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            if _alive(lock.read_text()):
+                yield False
+                return
+            lock.unlink(missing_ok=True)
+            continue
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        try:
+            yield True
+        finally:
+            lock.unlink(missing_ok=True)
+        return
+    yield False
+
+
+def _train_and_score(plan: TablePlan, config: str | None, setup: str, seed: int, run_dir: Path, progress: bool) -> dict:
     from ..agents.predictors.hivt.config import HivtConfig
     from ..agents.predictors.hivt.data import load_samples
     from ..agents.predictors.hivt.predictor import HivtPredictor
     from ..agents.predictors.hivt.train import PredictorTrainOptions, train_predictor
 
-    run_dir = Path(plan.out) / (config or "gt") / setup / f"seed{seed}"
-    scores_path = run_dir / "scores.json"
-    if scores_path.exists():
-        return json.loads(scores_path.read_text())
     features = lambda root: None if setup == "gt-map" else _features(root, config)
     train = load_samples(plan.train, features(plan.train), setup, progress=progress)
     cfg = HivtConfig(setup=setup)
@@ -126,11 +171,13 @@ def run_one(plan: TablePlan, config: str | None, setup: str, seed: int, progress
     opts = PredictorTrainOptions(steps=plan.steps, max_minutes=plan.max_minutes, seed=seed, threads=plan.threads)
     summary = train_predictor(cfg, train, run_dir, opts, perception=config, progress=progress,
                               command=f"(bevenv paper-table) {config} {setup} seed {seed}")
+    if summary["interrupted"]:
+        raise SystemExit(f"paper-table: training of {run_dir} was stopped; run the command again to resume it")
     del train
     test = load_samples(plan.test, features(plan.test), setup)
     scores = means(score_samples(HivtPredictor(run_dir / "checkpoint.pt"), test, progress=progress, desc=f"{config} {setup}"))
     record = {"config": config, "setup": setup, "seed": seed, "train": summary, "scores": scores}
-    _write_json(scores_path, record)
+    _write_json(run_dir / "scores.json", record)
     return record
 
 
@@ -155,8 +202,15 @@ def build(plan: TablePlan, progress: bool = True) -> dict:
     jobs += [(c, setup, s) for c in plan.configs for setup in plan.setups if setup != "gt-map"
              for s in plan.seeds_for(c)]
     results: dict = {}
+    busy = []
     for config, setup, seed in tqdm(jobs, desc="paper-table", unit="run", disable=not progress):
-        results.setdefault((config, setup), []).append(run_one(plan, config, setup, seed, progress))
+        record = run_one(plan, config, setup, seed, progress)
+        if record is None:
+            busy.append(f"{config} {setup} seed {seed}")
+        else:
+            results.setdefault((config, setup), []).append(record)
+    if busy:
+        print(f"paper-table: left to the builders running them: {', '.join(busy)}", file=sys.stderr)
     return results
 
 

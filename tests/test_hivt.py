@@ -304,3 +304,17 @@ def test_open_loop_eval_runs_a_perception_module_and_names_the_stack(pred_data, 
     names = {r["predictor"] for r in result.records}
     assert names == {"constant_velocity@maptr-tiny", f"hivt:{bev_checkpoint}@maptr-tiny"}
     assert all(r["timings_ms"]["encode"] > 0 for r in result.records)
+
+
+def test_parallel_table_builders_never_share_a_run(tmp_path):
+    import os
+
+    from bevenv.eval.prediction_table import _claim
+
+    with _claim(tmp_path) as first:
+        with _claim(tmp_path) as second:
+            assert first and not second  # this process holds it
+    (tmp_path / "running.lock").write_text("999999999")  # a crashed builder's lock
+    with _claim(tmp_path) as third:
+        assert third and (tmp_path / "running.lock").read_text() == str(os.getpid())
+    assert not (tmp_path / "running.lock").exists()
