@@ -85,7 +85,7 @@ def _cmd_paper_table(args) -> int:
                      seeds=args.seeds, headline=args.headline, steps=args.steps, max_minutes=args.max_minutes,
                      out=args.out, threads=args.threads)
     reference = run_reference(plan, progress=not args.quiet)
-    results = build(plan, progress=not args.quiet)
+    results = build(plan, progress=not args.quiet, train=not args.report)
     print(format_table(results, reference, "all"))
     if args.doc:
         print(f"table written to {write_markdown(results, reference, plan, args.doc, command_line())}")
@@ -229,6 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     table.add_argument("--threads", type=int, default=1)
     table.add_argument("--out", default="runs/paper_table")
     table.add_argument("--doc", default="docs/prediction_table.md", help="write the markdown table here")
+    table.add_argument("--report", action="store_true", help="train nothing: the table of the runs finished so far")
     table.add_argument("--quiet", action="store_true")
     table.set_defaults(func=_cmd_paper_table)
 

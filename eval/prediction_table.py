@@ -196,21 +196,26 @@ def run_reference(plan: TablePlan, progress: bool) -> dict:
     return record
 
 
-def build(plan: TablePlan, progress: bool = True) -> dict:
-    """Every run of the plan (trained unless done) -> {(config, setup): [records over seeds]}."""
+def build(plan: TablePlan, progress: bool = True, train: bool = True) -> dict:
+    """Every run of the plan (trained unless done; with ``train=False`` only the finished
+    ones) -> {(config, setup): [records over seeds]}."""
     jobs = [(None, "gt-map", 0)] if "gt-map" in plan.setups else []  # needs no map model: one run
     jobs += [(c, setup, s) for c in plan.configs for setup in plan.setups if setup != "gt-map"
              for s in plan.seeds_for(c)]
     results: dict = {}
     busy = []
     for config, setup, seed in tqdm(jobs, desc="paper-table", unit="run", disable=not progress):
+        done = Path(plan.out) / (config or "gt") / setup / f"seed{seed}" / "scores.json"
+        if not train and not done.exists():
+            busy.append(f"{config} {setup} seed {seed}")
+            continue
         record = run_one(plan, config, setup, seed, progress)
         if record is None:
             busy.append(f"{config} {setup} seed {seed}")
         else:
             results.setdefault((config, setup), []).append(record)
     if busy:
-        print(f"paper-table: left to the builders running them: {', '.join(busy)}", file=sys.stderr)
+        print(f"paper-table: not finished (left out of the table): {', '.join(busy)}", file=sys.stderr)
     return results
 
 
