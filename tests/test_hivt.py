@@ -318,3 +318,17 @@ def test_parallel_table_builders_never_share_a_run(tmp_path):
     with _claim(tmp_path) as third:
         assert third and (tmp_path / "running.lock").read_text() == str(os.getpid())
     assert not (tmp_path / "running.lock").exists()
+
+
+def test_table_report_reads_finished_runs_and_trains_nothing(tmp_path):
+    import json
+
+    from bevenv.eval.prediction_table import TablePlan, build
+
+    plan = TablePlan(train="none", test="none", configs=("maptr",), setups=("baseline", "bev"), seeds=2, headline="maptr",
+                     steps=1, max_minutes=None, out=str(tmp_path))
+    done = tmp_path / "maptr" / "bev" / "seed1" / "scores.json"
+    done.parent.mkdir(parents=True)
+    done.write_text(json.dumps({"config": "maptr", "setup": "bev", "seed": 1, "scores": {}}))
+    results = build(plan, progress=False, train=False)
+    assert list(results) == [("maptr", "bev")] and results[("maptr", "bev")][0]["seed"] == 1
