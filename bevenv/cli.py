@@ -82,7 +82,7 @@ def _cmd_paper_table(args) -> int:
     from .eval.prediction_table import TablePlan, build, command_line, format_table, run_reference, write_markdown
 
     plan = TablePlan(train=args.train, test=args.test, configs=tuple(args.configs), setups=tuple(args.setups),
-                     seeds=args.seeds, headline=args.headline, steps=args.steps, max_minutes=args.max_minutes,
+                     seeds=args.seeds, headline=tuple(args.headline), steps=args.steps, max_minutes=args.max_minutes,
                      out=args.out, threads=args.threads)
     reference = run_reference(plan, progress=not args.quiet)
     results = build(plan, progress=not args.quiet, train=not args.report)
@@ -223,7 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
     table.add_argument("--configs", type=_names, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"])
     table.add_argument("--setups", type=_names, default=["gt-map", "baseline", "unc", "bev"])
     table.add_argument("--seeds", type=int, default=3, help="training seeds for the --headline config's rows")
-    table.add_argument("--headline", default="maptr")
+    table.add_argument("--headline", type=_names, default=["maptr", "streammapnet"],
+                       help="configs whose rows get --seeds seeds (the temporal ones: the paper's headline)")
     table.add_argument("--steps", type=int, default=1000, help="training steps (batch 16) per run: equal for every row")
     table.add_argument("--max-minutes", type=float, default=10.0, help="CPU minutes per training run at most")
     table.add_argument("--threads", type=int, default=1)

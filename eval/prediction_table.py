@@ -89,15 +89,15 @@ class TablePlan:
     test: str
     configs: tuple[str, ...]
     setups: tuple[str, ...]
-    seeds: int  # for the headline config's rows
-    headline: str  # the config whose rows get ``seeds`` seeds (the others get one)
+    seeds: int  # for the headline configs' rows
+    headline: tuple[str, ...]  # the configs whose rows get ``seeds`` seeds (the others get one)
     steps: int
     max_minutes: float | None
     out: str
     threads: int = 1
 
     def seeds_for(self, config: str) -> range:
-        return range(self.seeds if config == self.headline else 1)
+        return range(self.seeds if config in self.headline else 1)
 
 
 def _features(root: str, config: str) -> Path:
@@ -299,7 +299,7 @@ def write_markdown(results: dict, reference: dict, plan: TablePlan, path: str | 
         + (f" or {plan.max_minutes:g} CPU minutes, whichever came first," if plan.max_minutes else ",")
         + f" on `{plan.train}`, scored on the held-out `{plan.test}` (the same frames and agents for every row:"
         " full 2 s history, full 3 s future, inside the 60 m x 30 m perception range). K = 6; MR at 2 m."
-        f" `{plan.headline}` rows: mean ± std over {plan.seeds} training seeds; others one seed.",
+        f" {', '.join(f'`{h}`' for h in plan.headline)} rows: mean ± std over {plan.seeds} training seeds; others one seed.",
         "(%) is the change against `baseline` of the same map model (negative is better).",
         "",
         f"Paper anchor (nuScenes, HiVT + MapTR, minADE/minFDE/MR): baseline {base[0]} / {base[1]} / {base[2]},"

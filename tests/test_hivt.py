@@ -325,7 +325,7 @@ def test_table_report_reads_finished_runs_and_trains_nothing(tmp_path):
 
     from bevenv.eval.prediction_table import TablePlan, build
 
-    plan = TablePlan(train="none", test="none", configs=("maptr",), setups=("baseline", "bev"), seeds=2, headline="maptr",
+    plan = TablePlan(train="none", test="none", configs=("maptr",), setups=("baseline", "bev"), seeds=2, headline=("maptr",),
                      steps=1, max_minutes=None, out=str(tmp_path))
     done = tmp_path / "maptr" / "bev" / "seed1" / "scores.json"
     done.parent.mkdir(parents=True)
