@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 BEVENV := $(VENV)/bin/bevenv
 
-.PHONY: setup run test bench clean
+.PHONY: setup run test bench table clean
 
 setup: $(VENV)/.installed
 
@@ -16,20 +16,26 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install --quiet -e ".[test]"
 	touch $@
 
-# No trained perception/prediction stack exists yet: the main job evaluates the baselines
-# that need no training (constant velocity; lane following on the privileged GT map).
+# The default stack: the best camera-only combination of the paper table
+# (docs/prediction_table.md), i.e. the committed hivt checkpoint behind its map model.
+PERCEPTION := checkpoints/streammapnet.pt
+STACK := hivt
+
 run: setup
-	@echo "bevenv: no trained stack yet -- evaluating the non-learned baselines"
-	$(BEVENV) eval --scenarios Highway,Roundabout,Intersection --predictors constant_velocity,lane_following \
-		--episodes 3 --steps 150 --workers 2 --out runs/main
-	$(BEVENV) eval --closed-loop --scenarios Highway,Roundabout,Intersection --predictors constant_velocity,lane_following \
-		--latency none,300 --episodes 3 --steps 150 --workers 2 --out runs/main/closed_loop
+	$(BEVENV) eval --scenarios Roundabout,Intersection,TownTest --predictors $(STACK),constant_velocity \
+		--perception $(PERCEPTION) --episodes 2 --steps 120 --workers 2 --out runs/main
+	$(BEVENV) eval --closed-loop --scenarios Roundabout,Intersection --predictors $(STACK),constant_velocity \
+		--perception $(PERCEPTION) --latency none,300 --episodes 2 --steps 100 --workers 2 --out runs/main/closed_loop
 
 test: setup
 	$(PY) -m pytest
 
 bench: setup
 	$(BEVENV) bench --steps 200
+	$(BEVENV) bench-stack --map-checkpoints checkpoints/maptr.pt,checkpoints/maptrv2.pt,checkpoints/maptrv2-cl.pt,checkpoints/streammapnet.pt
+
+table: setup
+	$(BEVENV) paper-table
 
 clean:
 	rm -rf $(VENV) runs *.egg-info

@@ -177,11 +177,11 @@ def stack_figure(rows: list[dict], path: str | Path) -> Path:
     panels = []
     for r in rows:
         s = r["scaling"]
-        a = line_plot({f"{r['config']} + HiVT (decode)": (s["agents"], s["by_agents"]["decode"]),
-                       f"{r['config']} + HiVT-BEV (direct)": (s["agents"], s["by_agents"]["direct"])},
-                      f"{r['config']}: runtime vs agents", "number of agents", "ms")
+        a = line_plot({"decode path": (s["agents"], s["by_agents"]["decode"]),
+                       "direct path": (s["agents"], s["by_agents"]["direct"])},
+                      f"{r['config']} + HiVT: runtime vs agents", "number of agents", "ms")
         e = line_plot({"decode path": (s["elements"], s["by_elements"]["decode"]),
                        "direct path": (s["elements"], s["by_elements"]["direct"])},
-                      f"{r['config']}: runtime vs map elements", "map elements", "ms")
+                      f"{r['config']} + HiVT: runtime vs map elements", "map elements", "ms")
         panels.append(np.concatenate([a, e], 1))
     return save_rgb(np.concatenate(panels, 0), path)

@@ -332,3 +332,19 @@ def test_table_report_reads_finished_runs_and_trains_nothing(tmp_path):
     done.write_text(json.dumps({"config": "maptr", "setup": "bev", "seed": 1, "scores": {}}))
     results = build(plan, progress=False, train=False)
     assert list(results) == [("maptr", "bev")] and results[("maptr", "bev")][0]["seed"] == 1
+
+
+def test_the_default_stack_is_committed_and_matches_the_makefile(pred_data):
+    from pathlib import Path
+
+    from bevenv.agents.predictors.hivt import DEFAULT_CHECKPOINT
+
+    ckpt = torch.load(DEFAULT_CHECKPOINT, weights_only=True)
+    makefile = (Path(__file__).resolve().parents[1] / "Makefile").read_text()
+    assert f"PERCEPTION := checkpoints/{ckpt['perception']}.pt" in makefile  # the map model it was trained behind
+    assert ckpt["step"] == ckpt["train"]["steps"] and "minFDE_6" in ckpt["metrics"]["all scenarios"]["all"]
+    predictor = make_predictor("hivt")
+    root, features, _ = pred_data
+    smp = next(s for s in load_samples(root, features, predictor.cfg.setup) if s.scored_mask.any())
+    inputs = smp.inputs(predictor.requires)
+    validate_forecast(predictor.predict(inputs), "hivt", inputs.target_ids)

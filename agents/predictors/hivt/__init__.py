@@ -15,7 +15,7 @@ from pathlib import Path
 from bevenv.predictor import register_predictor
 
 CHECKPOINTS = Path(__file__).resolve().parents[3] / "checkpoints"
-DEFAULT_CHECKPOINT = CHECKPOINTS / "hivt-bev-maptr.pt"
+DEFAULT_CHECKPOINT = CHECKPOINTS / "hivt-unc-streammapnet.pt"  # the default stack: see checkpoints/README.md
 
 
 def make_hivt(checkpoint: str | Path = DEFAULT_CHECKPOINT, threads: int | None = None):

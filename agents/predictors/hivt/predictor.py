@@ -1,8 +1,8 @@
 """The trained HiVT-style model as a bevenv :class:`~bevenv.predictor.Predictor`.
 
->>> predictor = make_predictor("hivt", checkpoint="checkpoints/hivt-bev-maptr.pt")
->>> env = ForecastingWrapper(gym.make("bevenv/Intersection-v0"), {"hivt": predictor},
-...                          perception=MapPerception("checkpoints/maptr.pt"), map_source="perception")
+>>> predictor = make_predictor("hivt")  # the committed default: checkpoints/hivt-unc-streammapnet.pt
+>>> env = ForecastingWrapper(gym.make("bevenv/Intersection-v0"), predictor,
+...                          perception=MapPerception("checkpoints/streammapnet.pt"), map_source="perception")
 
 What it ``requires`` follows the checkpoint's setup: ``bev`` the BEV grid, ``unc`` the map
 with Laplace scales, ``baseline`` and ``gt-map`` the vector map (which one, GT or decoded,
