@@ -30,11 +30,21 @@ run: setup
 test: setup
 	$(PY) -m pytest
 
-bench: setup
+MAP_MODELS := maptr maptrv2 maptrv2-cl streammapnet
+
+# The prediction datasets (each command resumes, so a second run costs nothing).
+data/pred_test/manifest.json: | setup
+	$(BEVENV) generate --scenarios Roundabout,Intersection,TownTest --episodes 8 --split test --steps 100 --stride 1 --out data/pred_test
+data/pred_train/manifest.json: | setup
+	$(BEVENV) generate --scenarios Roundabout,Intersection,Town --episodes 30 --split train --steps 100 --stride 1 --out data/pred_train
+
+bench: setup data/pred_test/manifest.json
 	$(BEVENV) bench --steps 200
 	$(BEVENV) bench-stack --map-checkpoints checkpoints/maptr.pt,checkpoints/maptrv2.pt,checkpoints/maptrv2-cl.pt,checkpoints/streammapnet.pt
 
-table: setup
+# The paper's table: every map model's features, then every run (about 1.5 h on 2 cores).
+table: setup data/pred_test/manifest.json data/pred_train/manifest.json
+	for m in $(MAP_MODELS); do $(BEVENV) cache-features --checkpoint checkpoints/$$m.pt --data data/pred_test,data/pred_train; done
 	$(BEVENV) paper-table
 
 clean:
