@@ -301,9 +301,10 @@ def write_markdown(results: dict, reference: dict, plan: TablePlan, path: str | 
         " full 2 s history, full 3 s future, inside the 60 m x 30 m perception range). K = 6; MR at 2 m."
         f" {', '.join(f'`{h}`' for h in plan.headline)} rows: mean ± std over {plan.seeds} training seeds; others one seed.",
         "(%) is the change against `baseline` of the same map model (negative is better).",
+        "What the numbers say, and the runtime claim: [prediction.md](prediction.md#results-2-core-cpu-2026-12-14).",
         "",
-        f"Paper anchor (nuScenes, HiVT + MapTR, minADE/minFDE/MR): baseline {base[0]} / {base[1]} / {base[2]},"
-        f" BEV {bev[0]} / {bev[1]} / {bev[2]} ({100 * (bev[1] - base[1]) / base[1]:+.1f}% minFDE).",
+        f"Paper anchor (nuScenes, HiVT + MapTR, minADE/minFDE/MR): baseline {base[0]:.4f} / {base[1]:.4f} / {base[2]:.4f},"
+        f" BEV {bev[0]:.4f} / {bev[1]:.4f} / {bev[2]:.4f} ({100 * (bev[1] - base[1]) / base[1]:+.1f}% minFDE).",
         "",
         "## All agents (`all` protocol)",
         "",
@@ -329,4 +330,5 @@ def write_markdown(results: dict, reference: dict, plan: TablePlan, path: str | 
 
 
 def command_line() -> str:
-    return "bevenv " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    """The command that builds this table: this one, less the flags that only report or quieten."""
+    return "bevenv " + " ".join(shlex.quote(a) for a in sys.argv[1:] if a not in ("--report", "--quiet"))
