@@ -213,7 +213,7 @@ def test_training_resumes_to_the_same_weights_and_the_predictor_runs(pred_data, 
     split = torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)["model"]
     assert all(torch.equal(full[k], split[k]) for k in full)
     with pytest.raises(ValueError, match="another config"):
-        train_predictor(cfg, samples, tmp_path / "split", replace(opts, lr=1e-3), progress=False)
+        train_predictor(cfg, samples, tmp_path / "split", replace(opts, lr=opts.lr * 2), progress=False)
 
     path = export(tmp_path / "full", tmp_path / "hivt.pt")
     predictor = make_predictor("hivt", checkpoint=path)
