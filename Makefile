@@ -20,12 +20,13 @@ $(VENV)/.installed: pyproject.toml
 # (docs/prediction_table.md), i.e. the committed hivt checkpoint behind its map model.
 PERCEPTION := checkpoints/streammapnet.pt
 STACK := hivt
+TEST_SEED := 2000000  # episode seeds of the test split (bevenv.dataset.SPLIT_SEED_OFFSET): never trained on
 
 run: setup
 	$(BEVENV) eval --scenarios Roundabout,Intersection,TownTest --predictors $(STACK),constant_velocity \
-		--perception $(PERCEPTION) --episodes 2 --steps 120 --workers 2 --out runs/main
+		--perception $(PERCEPTION) --seed $(TEST_SEED) --episodes 2 --steps 120 --workers 2 --out runs/main
 	$(BEVENV) eval --closed-loop --scenarios Roundabout,Intersection --predictors $(STACK),constant_velocity \
-		--perception $(PERCEPTION) --latency none,300 --episodes 2 --steps 100 --workers 2 --out runs/main/closed_loop
+		--perception $(PERCEPTION) --seed $(TEST_SEED) --latency none,300 --episodes 2 --steps 100 --workers 2 --out runs/main/closed_loop
 
 test: setup
 	$(PY) -m pytest
