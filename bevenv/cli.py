@@ -222,9 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
     table.add_argument("--test", default="data/pred_test", help="held-out split (with features/<config>/)")
     table.add_argument("--configs", type=_names, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"])
     table.add_argument("--setups", type=_names, default=["gt-map", "baseline", "unc", "bev"])
-    table.add_argument("--seeds", type=int, default=3, help="training seeds for the --headline config's rows")
-    table.add_argument("--headline", type=_names, default=["maptr", "streammapnet"],
-                       help="configs whose rows get --seeds seeds (the temporal ones: the paper's headline)")
+    table.add_argument("--seeds", type=int, default=3, help="training seeds for the --headline configs' rows")
+    table.add_argument("--headline", type=_names, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"],
+                       help="configs whose rows get --seeds seeds (the others get one)")
     table.add_argument("--steps", type=int, default=1000, help="training steps (batch 16) per run: equal for every row")
     table.add_argument("--max-minutes", type=float, default=10.0, help="CPU minutes per training run at most")
     table.add_argument("--threads", type=int, default=1)
