@@ -83,6 +83,9 @@ def load_samples(data_root: str | Path, features: str | Path | None = None, setu
     needed for every setup but ``gt-map``; its sampled frames are used, so all setups (and
     the training-free baselines) are scored on the same frames."""
     root = Path(data_root)
+    for folder, what in ((root, "`bevenv generate --stride 1`"), (None if features is None else Path(features), "`bevenv cache-features`")):
+        if folder is not None and not (folder / MANIFEST).exists():
+            raise ValueError(f"{folder} is not a {what} folder (no {MANIFEST})")
     manifest = json.loads((root / MANIFEST).read_text())
     files = [s["file"] for s in manifest["shards"] if (root / s["file"]).exists()][:max_episodes]
     if setup != "gt-map" and features is None:
