@@ -66,3 +66,34 @@ def cut_log(path: Path, step: int, fields: list[str]) -> None:
         w = csv.DictWriter(f, fields)
         w.writeheader()
         w.writerows(rows)
+
+
+def restore(ckpt: dict, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> tuple[int, float]:
+    """Load a training checkpoint's weights, optimizer and RNG state; (step, training seconds)."""
+    model.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    torch.set_rng_state(ckpt["rng"])
+    return int(ckpt["step"]), float(ckpt["train_seconds"])
+
+
+def training_state(model: torch.nn.Module, optimizer: torch.optim.Optimizer, step: int, train_seconds: float) -> dict:
+    """What :func:`restore` needs, for a checkpoint."""
+    return {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
+            "train_seconds": train_seconds, "rng": torch.get_rng_state()}
+
+
+def open_log(path: Path, fields: list[str], step: int):
+    """(file, csv writer): a fresh log at step 0, else the old one cut back to ``step``."""
+    fresh = step == 0 or not path.exists()
+    if not fresh:
+        cut_log(path, step, fields)
+    f = open(path, "w" if fresh else "a", newline="")
+    log = csv.DictWriter(f, fields)
+    if fresh:
+        log.writeheader()
+    return f, log
+
+
+def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    for group in optimizer.param_groups:
+        group["lr"] = lr

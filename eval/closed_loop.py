@@ -43,7 +43,7 @@ from ..world import WorldState
 from ..wrappers import ForecastingModule
 from .metrics.closed_loop import METRICS, STATISTICS, EpisodeTrace, box_corners, closed_loop_metrics, episode_collisions
 from .runner import (RESULTS_FILE, _rewrite, append_records, load_perception, read_records, resolve_named,
-                     resolve_predictors, stack_label)
+                     resolve_map_source, resolve_predictors, stack_label)
 from .summary import CI_METHOD, _json_value, mean_ci95
 
 NO_PREDICTOR = "none"  # the planner drives without forecasts (a control: what forecasts buy)
@@ -471,10 +471,7 @@ def evaluate_closed_loop(
     default with one, or "gt") says which map they see. Records then name the predictor
     ``<name>@<perception>``.
     """
-    if map_source is None:
-        map_source = "perception" if perception is not None else "gt"
-    if map_source == "perception" and perception is None:
-        raise ValueError("map_source='perception' needs a perception module (a checkpoint path)")
+    map_source = resolve_map_source(perception, map_source)
     for name, value in (("episodes", episodes), ("steps", steps), ("workers", workers)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")

@@ -30,11 +30,10 @@ def forecast_figure(scenario: str, predictors: Mapping[str, Predictor], out_path
     """One scene ``step`` steps into an episode: the camera mosaic, then one top-down panel
     per predictor with its six modes (the most probable one darker) over the GT map.
     ``perception`` (a map-model checkpoint) runs in front of the predictors as in the loop."""
-    from .runner import load_perception
+    from .runner import load_perception, resolve_map_source
 
     env = BevEnv(scenario, **(env_kwargs or {}))
-    source = map_source or ("perception" if perception is not None else "gt")
-    module = ForecastingModule.for_env(env, predictors, load_perception(perception), source)
+    module = ForecastingModule.for_env(env, predictors, load_perception(perception), resolve_map_source(perception, map_source))
     action = idle_action(env.action_space)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

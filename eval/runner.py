@@ -105,6 +105,15 @@ def stack_label(predictor: str, perception=None, map_source: str = "gt") -> str:
     return f"{predictor}@{name}" if map_source == "perception" else f"{predictor}@{name}:gt-map"
 
 
+def resolve_map_source(perception, map_source: str | None) -> str:
+    """The map predictors see: the perception module's by default when there is one."""
+    if map_source is None:
+        return "perception" if perception is not None else "gt"
+    if map_source == "perception" and perception is None:
+        raise ValueError("map_source='perception' needs a perception module (a checkpoint path)")
+    return map_source
+
+
 _PERCEPTION_CACHE: dict[str, object] = {}
 
 
@@ -265,10 +274,7 @@ def evaluate(
     ``map_source`` ("perception", the default with one, or "gt") is the map they see, and
     records name them ``<name>@<perception>``.
     """
-    if map_source is None:
-        map_source = "perception" if perception is not None else "gt"
-    if map_source == "perception" and perception is None:
-        raise ValueError("map_source='perception' needs a perception module (a checkpoint path)")
+    map_source = resolve_map_source(perception, map_source)
     for name, value in (("episodes", episodes), ("steps", steps), ("workers", workers)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")

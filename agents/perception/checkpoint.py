@@ -30,11 +30,21 @@ def save_atomic(obj: dict, path: str | Path) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: str | Path) -> dict:
+def read_checkpoint(path: str | Path, fmt: str, what: str) -> dict:
+    """A weights-only checkpoint dict, refused unless its ``format`` is ``fmt``."""
     ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a bevenv map-model checkpoint (format {FORMAT})")
+    if not isinstance(ckpt, dict) or ckpt.get("format") != fmt:
+        raise ValueError(f"{path} is not a bevenv {what} checkpoint (format {fmt})")
     return ckpt
+
+
+def float_weights(state: dict) -> dict:
+    """A state dict with fp16 (exported) tensors back in fp32."""
+    return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    return read_checkpoint(path, FORMAT, "map-model")
 
 
 def model_from_checkpoint(path_or_ckpt) -> tuple[MapModel, MapModelConfig, dict]:
@@ -42,8 +52,7 @@ def model_from_checkpoint(path_or_ckpt) -> tuple[MapModel, MapModelConfig, dict]
     ckpt = path_or_ckpt if isinstance(path_or_ckpt, dict) else load_checkpoint(path_or_ckpt)
     cfg = MapModelConfig.from_dict(ckpt["config"])
     model = MapModel(cfg)
-    state = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
-    model.load_state_dict(state)
+    model.load_state_dict(float_weights(ckpt["model"]))
     model.eval()
     return model, cfg, ckpt
 

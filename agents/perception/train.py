@@ -17,7 +17,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -29,7 +28,7 @@ from tqdm import tqdm
 
 from bevenv.types import MapClass
 
-from ..training import batch_indices, cut_log, stop_on_sigterm, warmup_cosine
+from ..training import batch_indices, open_log, restore, set_lr, stop_on_sigterm, training_state, warmup_cosine
 from .checkpoint import FORMAT, export_weights, load_checkpoint, save_atomic
 from .config import MapModelConfig
 from .data import MapFrames, collate
@@ -163,11 +162,7 @@ def train(cfg: MapModelConfig, train_roots, out_dir, options: TrainOptions = Tra
         ckpt = load_checkpoint(ckpt_path)
         if ckpt["config"] != cfg.to_dict():
             raise ValueError(f"{ckpt_path} was trained with another config; use another --out")
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        step, train_seconds = int(ckpt["step"]), float(ckpt["train_seconds"])
-        torch.set_rng_state(ckpt["rng"])
-        cut_log(log_path, step, LOG_FIELDS)
+        step, train_seconds = restore(ckpt, model, opt)
         init_info = ckpt.get("init")
     elif init is not None:
         init_info = init_from(model, init, init_prefixes)
@@ -185,16 +180,11 @@ def train(cfg: MapModelConfig, train_roots, out_dir, options: TrainOptions = Tra
         from torch.utils.tensorboard import SummaryWriter  # needs the tensorboard package
 
         writer = SummaryWriter(str(out_dir / "tb"))
-    new_log = step == 0 or not log_path.exists()  # a fresh run starts a fresh log
-    log_file = open(log_path, "w" if new_log else "a", newline="")
-    log = csv.DictWriter(log_file, LOG_FIELDS)
-    if new_log:
-        log.writeheader()
+    log_file, log = open_log(log_path, LOG_FIELDS, step)
 
     def save():
-        save_atomic({"format": FORMAT, "config": cfg.to_dict(), "train": asdict(options), "model": model.state_dict(),
-                     "optimizer": opt.state_dict(), "step": step, "train_seconds": train_seconds,
-                     "rng": torch.get_rng_state(), "command": command, "init": init_info}, ckpt_path)
+        save_atomic({"format": FORMAT, "config": cfg.to_dict(), "train": asdict(options), "command": command,
+                     "init": init_info, **training_state(model, opt, step, train_seconds)}, ckpt_path)
 
     model.train()
     sigterm = stop_on_sigterm()
@@ -207,8 +197,7 @@ def train(cfg: MapModelConfig, train_roots, out_dir, options: TrainOptions = Tra
                 break
             t0 = time.perf_counter()
             lr = options.lr_at(step)
-            for g in opt.param_groups:
-                g["lr"] = lr
+            set_lr(opt, lr)
             idx = batch_indices(len(frames), step, options.batch_size, options.seed, pool)
             memory = valid = None
             if cfg.temporal_model and options.clip_len > 1:

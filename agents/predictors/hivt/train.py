@@ -9,7 +9,6 @@ row per ``log_every`` steps. AdamW with warm-up and cosine decay, as HiVT.
 
 from __future__ import annotations
 
-import csv
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -18,8 +17,8 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from ...perception.checkpoint import save_atomic
-from ...training import batch_indices, cut_log, stop_on_sigterm, warmup_cosine
+from ...perception.checkpoint import float_weights, read_checkpoint, save_atomic
+from ...training import batch_indices, open_log, restore, set_lr, stop_on_sigterm, training_state, warmup_cosine
 from .config import HivtConfig
 from .data import Sample, training_scene
 from .losses import prediction_loss
@@ -47,17 +46,14 @@ class PredictorTrainOptions:
 
 
 def load_predictor_checkpoint(path: str | Path) -> dict:
-    ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a bevenv predictor checkpoint (format {FORMAT})")
-    return ckpt
+    return read_checkpoint(path, FORMAT, "predictor")
 
 
 def model_from_checkpoint(path_or_ckpt) -> tuple[HivtModel, HivtConfig, dict]:
     ckpt = path_or_ckpt if isinstance(path_or_ckpt, dict) else load_predictor_checkpoint(path_or_ckpt)
     cfg = HivtConfig.from_dict(ckpt["config"])
     model = HivtModel(cfg)
-    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["model"].items()})
+    model.load_state_dict(float_weights(ckpt["model"]))
     model.eval()
     return model, cfg, ckpt
 
@@ -82,23 +78,14 @@ def train_predictor(cfg: HivtConfig, samples: list[Sample], out_dir: str | Path,
         budget_free = lambda d: {k: v for k, v in d.items() if k != "max_minutes"}  # a budget, not a hyperparameter
         if ckpt["config"] != cfg.to_dict() or budget_free(ckpt["train"]) != budget_free(asdict(options)):
             raise ValueError(f"{ckpt_path} was trained with another config or options; use another --out")
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        step, train_seconds = int(ckpt["step"]), float(ckpt["train_seconds"])
-        torch.set_rng_state(ckpt["rng"])
-        cut_log(log_path, step, LOG_FIELDS)
-    new_log = step == 0 or not log_path.exists()
-    log_file = open(log_path, "w" if new_log else "a", newline="")
-    log = csv.DictWriter(log_file, LOG_FIELDS)
-    if new_log:
-        log.writeheader()
+        step, train_seconds = restore(ckpt, model, opt)
+    log_file, log = open_log(log_path, LOG_FIELDS, step)
     scenes = [training_scene(s, cfg) for s in pool]
 
     def save():
-        save_atomic({"format": FORMAT, "config": cfg.to_dict(), "train": asdict(options), "model": model.state_dict(),
-                     "optimizer": opt.state_dict(), "step": step, "train_seconds": train_seconds,
-                     "rng": torch.get_rng_state(), "perception": perception, "command": command,
-                     "num_samples": len(pool)}, ckpt_path)
+        save_atomic({"format": FORMAT, "config": cfg.to_dict(), "train": asdict(options), "perception": perception,
+                     "command": command, "num_samples": len(pool), **training_state(model, opt, step, train_seconds)},
+                    ckpt_path)
 
     model.train()
     sigterm = stop_on_sigterm()
@@ -111,8 +98,7 @@ def train_predictor(cfg: HivtConfig, samples: list[Sample], out_dir: str | Path,
                 break
             t0 = time.perf_counter()
             lr = warmup_cosine(step, options.lr, options.warmup, options.steps, options.min_lr_ratio)
-            for g in opt.param_groups:
-                g["lr"] = lr
+            set_lr(opt, lr)
             batch = collate([scenes[i] for i in batch_indices(len(scenes), step, options.batch_size, options.seed)])
             losses = prediction_loss(model(batch), future_in_agent_frame(batch), batch.future_valid, batch.target)
             opt.zero_grad(set_to_none=True)
