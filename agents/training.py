@@ -5,17 +5,23 @@
   permutation per epoch, so a resumed run sees exactly the batches it would have.
 - :func:`stop_on_sigterm`: ``kill PID`` stops after the current step, checkpoint written.
 - :func:`cut_log`: on resume the CSV log is cut back to the checkpoint's step.
+- :func:`train_loop`: the loop itself (time budget, SIGTERM, bar, logs, checkpoints), around
+  each trainer's own step.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+import time
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 
 def warmup_cosine(step: int, lr: float, warmup: int, steps: int, min_ratio: float) -> float:
@@ -97,3 +103,42 @@ def open_log(path: Path, fields: list[str], step: int):
 def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
     for group in optimizer.param_groups:
         group["lr"] = lr
+
+
+@dataclass
+class LoopState:
+    step: int = 0
+    train_seconds: float = 0.0  # time spent in steps, summed over every session of the run
+    stopped_for_time: bool = False
+    interrupted: bool = False  # stopped by SIGTERM
+
+
+def train_loop(state: LoopState, *, steps: int, max_minutes: float | None, log_every: int, ckpt_every: int,
+               one_step: Callable[[int], dict], log_row: Callable[[LoopState, dict, float], None],
+               save: Callable[[], None], desc: str, progress: bool) -> LoopState:
+    """Run ``one_step(step) -> logs`` (with a ``loss`` entry) until ``steps``, the time budget
+    or a SIGTERM; time each step, move the progress bar, call ``log_row`` every ``log_every``
+    steps and ``save`` every ``ckpt_every`` steps and at the end, whatever ends the loop."""
+    sigterm = stop_on_sigterm()
+    bar = tqdm(total=steps, initial=state.step, desc=desc, unit="step", disable=not progress)
+    try:
+        while state.step < steps and not sigterm["stop"]:
+            if max_minutes is not None and state.train_seconds >= 60.0 * max_minutes:
+                state.stopped_for_time = True
+                break
+            t0 = time.perf_counter()
+            logs = one_step(state.step)
+            dt = time.perf_counter() - t0
+            state.train_seconds += dt
+            state.step += 1
+            bar.update()
+            bar.set_postfix(loss=f"{logs['loss']:.3f}")
+            if state.step % log_every == 0 or state.step == steps:
+                log_row(state, logs, dt)
+            if state.step % ckpt_every == 0:
+                save()
+    finally:
+        save()
+        bar.close()
+    state.interrupted = sigterm["stop"]
+    return state

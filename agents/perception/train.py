@@ -18,17 +18,16 @@
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from bevenv.types import MapClass
 
-from ..training import batch_indices, open_log, restore, set_lr, stop_on_sigterm, training_state, warmup_cosine
+from ..training import (LoopState, batch_indices, open_log, restore, set_lr, train_loop, training_state,
+                        warmup_cosine)
 from .checkpoint import FORMAT, export_weights, load_checkpoint, save_atomic
 from .config import MapModelConfig
 from .data import MapFrames, collate
@@ -155,14 +154,14 @@ def train(cfg: MapModelConfig, train_roots, out_dir, options: TrainOptions = Tra
     torch.manual_seed(options.seed)
     model = MapModel(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=options.lr, weight_decay=options.weight_decay)
-    step, train_seconds = 0, 0.0
+    state = LoopState()
     if ckpt_path.exists():
         if not resume:
             raise ValueError(f"{ckpt_path} exists; pass --resume to continue it or use another --out")
         ckpt = load_checkpoint(ckpt_path)
         if ckpt["config"] != cfg.to_dict():
             raise ValueError(f"{ckpt_path} was trained with another config; use another --out")
-        step, train_seconds = restore(ckpt, model, opt)
+        state.step, state.train_seconds = restore(ckpt, model, opt)
         init_info = ckpt.get("init")
     elif init is not None:
         init_info = init_from(model, init, init_prefixes)
@@ -180,63 +179,53 @@ def train(cfg: MapModelConfig, train_roots, out_dir, options: TrainOptions = Tra
         from torch.utils.tensorboard import SummaryWriter  # needs the tensorboard package
 
         writer = SummaryWriter(str(out_dir / "tb"))
-    log_file, log = open_log(log_path, LOG_FIELDS, step)
+    log_file, log = open_log(log_path, LOG_FIELDS, state.step)
 
     def save():
         save_atomic({"format": FORMAT, "config": cfg.to_dict(), "train": asdict(options), "command": command,
-                     "init": init_info, **training_state(model, opt, step, train_seconds)}, ckpt_path)
+                     "init": init_info, **training_state(model, opt, state.step, state.train_seconds)}, ckpt_path)
+
+    def one_step(step: int) -> dict:
+        lr = options.lr_at(step)
+        set_lr(opt, lr)
+        idx = batch_indices(len(frames), step, options.batch_size, options.seed, pool)
+        memory = valid = None
+        if cfg.temporal_model and options.clip_len > 1:
+            g = torch.Generator().manual_seed(options.seed * 7919 + step)
+            if torch.rand((), generator=g).item() < options.memory_prob:
+                bevs, poses = build_memory(model, frames, idx, cfg, options.clip_len)
+                poses_now = np.stack([frames.poses[i] for i in idx])
+                memory, valid = align_memory(bevs, poses, poses_now, model.grid)
+        batch = collate([frames[i] for i in idx], cfg.image_size)
+        loss, logs = compute_loss(model, criterion, batch, cfg, memory, valid)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if options.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), options.grad_clip)
+        opt.step()
+        return {**logs, "lr": lr}
+
+    def log_row(st: LoopState, logs: dict, dt: float) -> None:
+        row = {k: logs.get(k, "") for k in LOG_FIELDS}
+        row.update(step=st.step, lr=f"{logs['lr']:.3g}", sec_per_step=f"{dt:.3f}", train_minutes=f"{st.train_seconds / 60:.2f}")
+        log.writerow({k: (f"{v:.5f}" if isinstance(v, float) else v) for k, v in row.items()})
+        log_file.flush()
+        if writer is not None:
+            for k, v in logs.items():
+                writer.add_scalar(f"train/{k}", v, st.step)
 
     model.train()
-    sigterm = stop_on_sigterm()
-    bar = tqdm(total=options.steps, initial=step, desc=f"train-map {cfg.name}", unit="step", disable=not progress)
-    stopped_for_time = False
     try:
-        while step < options.steps and not sigterm["stop"]:
-            if options.max_minutes is not None and train_seconds >= 60.0 * options.max_minutes:
-                stopped_for_time = True
-                break
-            t0 = time.perf_counter()
-            lr = options.lr_at(step)
-            set_lr(opt, lr)
-            idx = batch_indices(len(frames), step, options.batch_size, options.seed, pool)
-            memory = valid = None
-            if cfg.temporal_model and options.clip_len > 1:
-                g = torch.Generator().manual_seed(options.seed * 7919 + step)
-                if torch.rand((), generator=g).item() < options.memory_prob:
-                    bevs, poses = build_memory(model, frames, idx, cfg, options.clip_len)
-                    poses_now = np.stack([frames.poses[i] for i in idx])
-                    memory, valid = align_memory(bevs, poses, poses_now, model.grid)
-            batch = collate([frames[i] for i in idx], cfg.image_size)
-            loss, logs = compute_loss(model, criterion, batch, cfg, memory, valid)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if options.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), options.grad_clip)
-            opt.step()
-            dt = time.perf_counter() - t0
-            train_seconds += dt
-            step += 1
-            bar.update()
-            bar.set_postfix(loss=f"{logs['loss']:.3f}", pts=f"{logs['pts']:.3f}")
-            if step % options.log_every == 0 or step == options.steps:
-                row = {k: logs.get(k, "") for k in LOG_FIELDS}
-                row.update(step=step, lr=f"{lr:.3g}", sec_per_step=f"{dt:.3f}", train_minutes=f"{train_seconds / 60:.2f}")
-                log.writerow({k: (f"{v:.5f}" if isinstance(v, float) else v) for k, v in row.items()})
-                log_file.flush()
-                if writer is not None:
-                    for k, v in logs.items():
-                        writer.add_scalar(f"train/{k}", v, step)
-            if step % options.ckpt_every == 0:
-                save()
+        train_loop(state, steps=options.steps, max_minutes=options.max_minutes, log_every=options.log_every,
+                   ckpt_every=options.ckpt_every, one_step=one_step, log_row=log_row, save=save,
+                   desc=f"train-map {cfg.name}", progress=progress)
     finally:
-        save()
-        bar.close()
         log_file.close()
         if writer is not None:
             writer.close()
-    summary = {"config": cfg.name, "steps": step, "train_minutes": train_seconds / 60.0, "stopped_for_time": stopped_for_time,
-               "init": init_info, "interrupted": sigterm["stop"]}
-    if val_root is not None and not sigterm["stop"]:
+    summary = {"config": cfg.name, "steps": state.step, "train_minutes": state.train_seconds / 60.0,
+               "stopped_for_time": state.stopped_for_time, "init": init_info, "interrupted": state.interrupted}
+    if val_root is not None and not state.interrupted:
         from .evaluate import evaluate_map
 
         val = MapFrames(val_root, depth=False)

@@ -10,15 +10,14 @@ row per ``log_every`` steps. AdamW with warm-up and cosine decay, as HiVT.
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from ...perception.checkpoint import float_weights, read_checkpoint, save_atomic
-from ...training import batch_indices, open_log, restore, set_lr, stop_on_sigterm, training_state, warmup_cosine
+from ...training import (LoopState, batch_indices, open_log, restore, set_lr, train_loop, training_state,
+                         warmup_cosine)
 from .config import HivtConfig
 from .data import Sample, training_scene
 from .losses import prediction_loss
@@ -72,57 +71,45 @@ def train_predictor(cfg: HivtConfig, samples: list[Sample], out_dir: str | Path,
     torch.manual_seed(options.seed)
     model = HivtModel(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=options.lr, weight_decay=options.weight_decay)
-    step, train_seconds = 0, 0.0
+    state = LoopState()
     if ckpt_path.exists():
         ckpt = load_predictor_checkpoint(ckpt_path)
         budget_free = lambda d: {k: v for k, v in d.items() if k != "max_minutes"}  # a budget, not a hyperparameter
         if ckpt["config"] != cfg.to_dict() or budget_free(ckpt["train"]) != budget_free(asdict(options)):
             raise ValueError(f"{ckpt_path} was trained with another config or options; use another --out")
-        step, train_seconds = restore(ckpt, model, opt)
-    log_file, log = open_log(log_path, LOG_FIELDS, step)
+        state.step, state.train_seconds = restore(ckpt, model, opt)
     scenes = [training_scene(s, cfg) for s in pool]
+
+    def one_step(step: int) -> dict:
+        lr = warmup_cosine(step, options.lr, options.warmup, options.steps, options.min_lr_ratio)
+        set_lr(opt, lr)
+        batch = collate([scenes[i] for i in batch_indices(len(scenes), step, options.batch_size, options.seed)])
+        losses = prediction_loss(model(batch), future_in_agent_frame(batch), batch.future_valid, batch.target)
+        opt.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), options.grad_clip)
+        opt.step()
+        return {"lr": lr, "loss": losses["total"].item(), "reg": losses["reg"].item(), "cls": losses["cls"].item()}
 
     def save():
         save_atomic({"format": FORMAT, "config": cfg.to_dict(), "train": asdict(options), "perception": perception,
-                     "command": command, "num_samples": len(pool), **training_state(model, opt, step, train_seconds)},
-                    ckpt_path)
+                     "command": command, "num_samples": len(pool),
+                     **training_state(model, opt, state.step, state.train_seconds)}, ckpt_path)
+
+    log_file, log = open_log(log_path, LOG_FIELDS, state.step)
+
+    def log_row(st: LoopState, logs: dict, dt: float) -> None:
+        log.writerow({"step": st.step, "lr": f"{logs['lr']:.3g}", **{k: f"{logs[k]:.5f}" for k in ("loss", "reg", "cls")},
+                      "sec_per_step": f"{dt:.4f}", "train_minutes": f"{st.train_seconds / 60:.2f}"})
+        log_file.flush()
 
     model.train()
-    sigterm = stop_on_sigterm()
-    bar = tqdm(total=options.steps, initial=step, desc=f"train-predictor {cfg.setup}", unit="step", disable=not progress)
-    stopped_for_time = False
-    try:
-        while step < options.steps and not sigterm["stop"]:
-            if options.max_minutes is not None and train_seconds >= 60.0 * options.max_minutes:
-                stopped_for_time = True
-                break
-            t0 = time.perf_counter()
-            lr = warmup_cosine(step, options.lr, options.warmup, options.steps, options.min_lr_ratio)
-            set_lr(opt, lr)
-            batch = collate([scenes[i] for i in batch_indices(len(scenes), step, options.batch_size, options.seed)])
-            losses = prediction_loss(model(batch), future_in_agent_frame(batch), batch.future_valid, batch.target)
-            opt.zero_grad(set_to_none=True)
-            losses["total"].backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), options.grad_clip)
-            opt.step()
-            dt = time.perf_counter() - t0
-            train_seconds += dt
-            step += 1
-            bar.update()
-            bar.set_postfix(loss=f"{losses['total'].item():.3f}")
-            if step % options.log_every == 0 or step == options.steps:
-                log.writerow({"step": step, "lr": f"{lr:.3g}", "loss": f"{losses['total'].item():.5f}",
-                              "reg": f"{losses['reg'].item():.5f}", "cls": f"{losses['cls'].item():.5f}",
-                              "sec_per_step": f"{dt:.4f}", "train_minutes": f"{train_seconds / 60:.2f}"})
-                log_file.flush()
-            if step % options.ckpt_every == 0:
-                save()
-    finally:
-        save()
-        bar.close()
-        log_file.close()
-    summary = {"setup": cfg.setup, "perception": perception, "steps": step, "train_minutes": train_seconds / 60.0,
-               "stopped_for_time": stopped_for_time, "interrupted": sigterm["stop"], "num_samples": len(pool),
+    with log_file:
+        train_loop(state, steps=options.steps, max_minutes=options.max_minutes, log_every=options.log_every,
+                   ckpt_every=options.ckpt_every, one_step=one_step, log_row=log_row, save=save,
+                   desc=f"train-predictor {cfg.setup}", progress=progress)
+    summary = {"setup": cfg.setup, "perception": perception, "steps": state.step, "train_minutes": state.train_seconds / 60.0,
+               "stopped_for_time": state.stopped_for_time, "interrupted": state.interrupted, "num_samples": len(pool),
                "parameters": model.num_parameters()}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
