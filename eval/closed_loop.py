@@ -37,12 +37,11 @@ from tqdm import tqdm
 from ..agents.planners import ActionSpec, LatencyBuffer, Planner, RouteProvider, make_planner, parse_latency
 from ..env import BevEnv
 from ..predictor import Predictor
-from ..scenarios import get_scenario
 from ..types import Forecast
 from ..world import WorldState
 from ..wrappers import ForecastingModule
 from .metrics.closed_loop import METRICS, STATISTICS, EpisodeTrace, box_corners, closed_loop_metrics, episode_collisions
-from .runner import (RESULTS_FILE, _rewrite, append_records, load_perception, read_records, resolve_named,
+from .runner import (RESULTS_FILE, _rewrite, append_records, check_run, load_perception, read_records, resolve_named,
                      resolve_map_source, resolve_predictors, stack_label)
 from .summary import CI_METHOD, _json_value, mean_ci95
 
@@ -472,12 +471,7 @@ def evaluate_closed_loop(
     ``<name>@<perception>``.
     """
     map_source = resolve_map_source(perception, map_source)
-    for name, value in (("episodes", episodes), ("steps", steps), ("workers", workers)):
-        if not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    scenarios = [get_scenario(s).name for s in scenarios]
-    if not scenarios:
-        raise ValueError("no scenarios given")
+    scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers)
     is_none = lambda p: isinstance(p, str) and p == NO_PREDICTOR
     named = [p for p in predictors if not is_none(p)]
     resolved = resolve_predictors(named) if named else {}

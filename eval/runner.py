@@ -105,6 +105,17 @@ def stack_label(predictor: str, perception=None, map_source: str = "gt") -> str:
     return f"{predictor}@{name}" if map_source == "perception" else f"{predictor}@{name}:gt-map"
 
 
+def check_run(scenarios: Sequence[str], **counts: int) -> list[str]:
+    """The scenarios by their registered names; every count a positive integer, or ValueError."""
+    for name, value in counts.items():
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    names = [get_scenario(s).name for s in scenarios]
+    if not names:
+        raise ValueError("no scenarios given")
+    return names
+
+
 def resolve_map_source(perception, map_source: str | None) -> str:
     """The map predictors see: the perception module's by default when there is one."""
     if map_source is None:
@@ -275,12 +286,7 @@ def evaluate(
     records name them ``<name>@<perception>``.
     """
     map_source = resolve_map_source(perception, map_source)
-    for name, value in (("episodes", episodes), ("steps", steps), ("workers", workers)):
-        if not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    scenarios = [get_scenario(s).name for s in scenarios]
-    if not scenarios:
-        raise ValueError("no scenarios given")
+    scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers)
     resolved = {stack_label(name, perception, map_source): p for name, p in resolve_predictors(predictors).items()}
     env_kwargs = json.loads(json.dumps(dict(env_kwargs or {})))  # as it reads back from the file
     out_dir = Path(out)
