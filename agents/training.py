@@ -74,6 +74,15 @@ def cut_log(path: Path, step: int, fields: list[str]) -> None:
         w.writerows(rows)
 
 
+def start_run(out_dir, threads: int, seed: int) -> tuple[Path, Path, Path]:
+    """Make the run folder, set the thread pool and seed the weights: (folder, checkpoint, log)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(max(1, threads))
+    torch.manual_seed(seed)
+    return out_dir, out_dir / "checkpoint.pt", out_dir / "log.csv"
+
+
 def restore(ckpt: dict, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> tuple[int, float]:
     """Load a training checkpoint's weights, optimizer and RNG state; (step, training seconds)."""
     model.load_state_dict(ckpt["model"])

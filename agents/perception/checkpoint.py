@@ -47,14 +47,19 @@ def load_checkpoint(path: str | Path) -> dict:
     return read_checkpoint(path, FORMAT, "map-model")
 
 
+def build_model(ckpt: dict, config_from_dict, model_cls):
+    """(model in eval mode with the checkpoint's weights, its config)."""
+    cfg = config_from_dict(ckpt["config"])
+    model = model_cls(cfg)
+    model.load_state_dict(float_weights(ckpt["model"]))
+    model.eval()
+    return model, cfg
+
+
 def model_from_checkpoint(path_or_ckpt) -> tuple[MapModel, MapModelConfig, dict]:
     """(model in eval mode, its config, the checkpoint dict)."""
     ckpt = path_or_ckpt if isinstance(path_or_ckpt, dict) else load_checkpoint(path_or_ckpt)
-    cfg = MapModelConfig.from_dict(ckpt["config"])
-    model = MapModel(cfg)
-    model.load_state_dict(float_weights(ckpt["model"]))
-    model.eval()
-    return model, cfg, ckpt
+    return (*build_model(ckpt, MapModelConfig.from_dict, MapModel), ckpt)
 
 
 def export_weights(src: str | Path | dict, dst: str | Path, half: bool = False, **extra) -> Path:

@@ -26,7 +26,7 @@ import torch
 
 from bevenv.types import MapClass
 
-from ..training import (LoopState, batch_indices, open_log, restore, set_lr, train_loop, training_state,
+from ..training import (LoopState, batch_indices, open_log, restore, set_lr, start_run, train_loop, training_state,
                         warmup_cosine)
 from .checkpoint import FORMAT, export_weights, load_checkpoint, save_atomic
 from .config import MapModelConfig
@@ -147,11 +147,7 @@ def train(cfg: MapModelConfig, train_roots, out_dir, options: TrainOptions = Tra
     ``init``: a checkpoint whose weights seed a *fresh* run wherever name and shape match
     (optionally only those under ``init_prefixes``, e.g. ``("backbone.",)``), as an
     ImageNet-pretrained backbone seeds the paper's models; ignored when resuming."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    ckpt_path, log_path = out_dir / "checkpoint.pt", out_dir / "log.csv"
-    torch.set_num_threads(max(1, options.threads))
-    torch.manual_seed(options.seed)
+    out_dir, ckpt_path, log_path = start_run(out_dir, options.threads, options.seed)
     model = MapModel(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=options.lr, weight_decay=options.weight_decay)
     state = LoopState()

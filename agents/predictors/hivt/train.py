@@ -15,9 +15,9 @@ from pathlib import Path
 
 import torch
 
-from ...perception.checkpoint import float_weights, read_checkpoint, save_atomic
-from ...training import (LoopState, batch_indices, open_log, restore, set_lr, train_loop, training_state,
-                         warmup_cosine)
+from ...perception.checkpoint import build_model, read_checkpoint, save_atomic
+from ...training import (LoopState, batch_indices, open_log, restore, set_lr, start_run, train_loop,
+                         training_state, warmup_cosine)
 from .config import HivtConfig
 from .data import Sample, training_scene
 from .losses import prediction_loss
@@ -50,11 +50,7 @@ def load_predictor_checkpoint(path: str | Path) -> dict:
 
 def model_from_checkpoint(path_or_ckpt) -> tuple[HivtModel, HivtConfig, dict]:
     ckpt = path_or_ckpt if isinstance(path_or_ckpt, dict) else load_predictor_checkpoint(path_or_ckpt)
-    cfg = HivtConfig.from_dict(ckpt["config"])
-    model = HivtModel(cfg)
-    model.load_state_dict(float_weights(ckpt["model"]))
-    model.eval()
-    return model, cfg, ckpt
+    return (*build_model(ckpt, HivtConfig.from_dict, HivtModel), ckpt)
 
 
 def train_predictor(cfg: HivtConfig, samples: list[Sample], out_dir: str | Path,
@@ -64,11 +60,7 @@ def train_predictor(cfg: HivtConfig, samples: list[Sample], out_dir: str | Path,
     pool = [s for s in samples if s.train_mask.any()]
     if not pool:
         raise ValueError("no sample has an agent to train on (present now, in range, with a future)")
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    ckpt_path, log_path = out_dir / "checkpoint.pt", out_dir / "log.csv"
-    torch.set_num_threads(max(1, options.threads))
-    torch.manual_seed(options.seed)
+    out_dir, ckpt_path, log_path = start_run(out_dir, options.threads, options.seed)
     model = HivtModel(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=options.lr, weight_decay=options.weight_decay)
     state = LoopState()
