@@ -42,6 +42,14 @@ EGO_DRIVERS = ("agent", "autopilot")
 _INT_MAX = np.iinfo(np.int64).max
 
 
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
 def _vehicle_class_constants() -> dict[type, dict[str, object]]:
     """The class-level parameters (UPPER_CASE attributes) of highway-env's vehicle classes."""
     from highway_env.vehicle.kinematics import Vehicle
@@ -81,6 +89,7 @@ class EnvConfig:
     gt_map: bool = True  # the privileged ground-truth vector map in the observation
     max_agents: int = 32
     max_map_elements: int = 128
+    max_world_vehicles: int = 256  # info["world_state"] is padded to this many rows (vector envs stack it)
     agent_radius: float = 50.0  # m: vehicles farther from the ego are not in the history
     x_range: tuple[float, float] = (-15.0, 15.0)  # perception range, ego frame
     y_range: tuple[float, float] = (-30.0, 30.0)
@@ -103,18 +112,27 @@ class EnvConfig:
         return cfg
 
     def validate(self) -> None:
+        """Every option's type and range, each error naming the option and what it accepts."""
         if self.ego not in EGO_DRIVERS:
             raise ValueError(f"ego must be one of {list(EGO_DRIVERS)}, got {self.ego!r}")
         if self.action not in _ACTIONS:
             raise ValueError(f"action must be one of {list(_ACTIONS)}, got {self.action!r}")
-        for name in ("max_agents", "max_map_elements", "substeps"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        for name in ("depth", "gt_map"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        for name in ("max_agents", "max_map_elements", "max_world_vehicles", "substeps"):
+            if not _is_int(getattr(self, name)) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        if not _is_number(self.agent_radius) or not 0 < self.agent_radius < np.inf:
+            raise ValueError(f"agent_radius must be a positive number of metres, got {self.agent_radius!r}")
+        size = self.image_size
+        if not (isinstance(size, (tuple, list)) and len(size) == 2 and all(_is_int(v) and v > 0 for v in size)):
+            raise ValueError(f"image_size must be (width, height), two positive integers, got {size!r}")
         for name in ("x_range", "y_range"):
-            lo, hi = getattr(self, name)
-            if not lo < 0 < hi:
-                raise ValueError(f"{name} must be (low, high) with low < 0 < high, got {(lo, hi)}")
+            value = getattr(self, name)
+            if not (isinstance(value, (tuple, list)) and len(value) == 2 and all(_is_number(v) for v in value)
+                    and value[0] < 0 < value[1] and np.isfinite(value).all()):
+                raise ValueError(f"{name} must be (low, high) metres with low < 0 < high, got {value!r}")
         if not isinstance(self.highway_config, dict):
             raise ValueError(f"highway_config must be a dict of highway-env options, got {type(self.highway_config).__name__}")
         reserved = [k for k in _RESERVED_HIGHWAY_KEYS if k in self.highway_config]
@@ -304,7 +322,7 @@ class BevEnv(gym.Env):
         timings.update(history=(t1 - t0) * 1e3, map=(t2 - t1) * 1e3, render=(t3 - t2) * 1e3)
         self._last_obs = obs
         self.last_timings = timings
-        info = {"step": self._step, "timestamp": self._step * STEP_SECONDS, "world_state": state.as_dict()}
+        info = {"step": self._step, "timestamp": self._step * STEP_SECONDS, "world_state": state.as_dict(pad_to=c.max_world_vehicles)}
         return obs, info
 
     def _boxes(self, state: WorldState) -> Boxes:

@@ -2,7 +2,9 @@
 
 A structural Protocol, not a base class, so a model from any framework plugs in as long as
 it has these three methods. Temporal models keep their memory between ``encode`` calls,
-align it with the ego pose they are handed, and drop it on ``reset``.
+align it with the ego pose they are handed, and drop it on ``reset``. A module may also
+say which map classes its decoder produces (``map_classes``, MapClass values), so that a
+predictor that needs one it never produces is refused before the run.
 """
 
 from __future__ import annotations
@@ -12,6 +14,13 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from .types import CameraFrame, VectorMap
+
+
+def decoded_classes(perception) -> frozenset[int] | None:
+    """The MapClass values a perception module's decoder can produce (``map_classes``), or
+    None when it does not say."""
+    classes = getattr(perception, "map_classes", None)
+    return None if classes is None else frozenset(int(c) for c in classes)
 
 
 @runtime_checkable

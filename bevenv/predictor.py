@@ -10,6 +10,7 @@ subclass or a factory returning one).
 from __future__ import annotations
 
 import abc
+import warnings
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Callable, ClassVar
@@ -39,10 +40,16 @@ class PredictionInputs:
 
 
 class Predictor(abc.ABC):
-    """Base class: set ``name`` and ``requires``, implement ``predict``."""
+    """Base class: set ``name`` and ``requires``, implement ``predict``.
+
+    ``map_classes``: the vector-map classes (MapClass values) the predictor cannot work
+    without; a map source that never produces one of them is refused up front rather
+    than letting the predictor quietly degrade.
+    """
 
     name: ClassVar[str] = "predictor"
     requires: ClassVar[frozenset[str]] = frozenset({"history"})
+    map_classes: ClassVar[frozenset[int]] = frozenset()
 
     def reset(self) -> None:
         """Called at the start of every episode; stateless predictors need nothing."""
@@ -105,8 +112,14 @@ def _load_entry_points() -> None:
         return
     _entry_points_loaded = True
     for ep in entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name not in _REGISTRY:
+        if ep.name in _REGISTRY:
+            continue
+        try:
             _REGISTRY[ep.name] = ep.load()
+        except Exception as err:  # one broken plug-in must not take every other predictor down
+            dist = f"{ep.dist.name} {ep.dist.version}" if ep.dist is not None else "an unknown distribution"
+            warnings.warn(f"skipping predictor entry point {ep.name!r} = {ep.value!r} of {dist}: "
+                          f"{type(err).__name__}: {err}", stacklevel=2)
 
 
 def available_predictors() -> list[str]:

@@ -8,7 +8,7 @@ of mutating.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -17,6 +17,27 @@ FUTURE_STEPS = 30  # 3 s at 10 Hz
 NUM_MODES = 6
 MAP_POINTS = 20  # MapTR's fixed vertex count per map element
 STEP_SECONDS = 0.1  # 10 Hz everywhere
+
+
+class ArrayFields:
+    """Equality for containers of arrays: same type and every field equal, array by array.
+
+    (The dataclass default compares fields as a tuple, which is ambiguous for arrays, so
+    Gymnasium's checker could not compare two ``info`` dicts holding a Forecast.)
+    """
+
+    def __eq__(self, other):
+        if type(other) is not type(self):
+            return NotImplemented
+        return all(_field_equal(getattr(self, f.name), getattr(other, f.name)) for f in fields(self))
+
+    __hash__ = object.__hash__
+
+
+def _field_equal(a, b) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return a is not None and b is not None and np.array_equal(a, b)
+    return a == b
 
 
 class MapClass(enum.IntEnum):
@@ -28,8 +49,8 @@ class MapClass(enum.IntEnum):
     CENTERLINE = 3
 
 
-@dataclass(frozen=True)
-class AgentHistory:
+@dataclass(frozen=True, eq=False)
+class AgentHistory(ArrayFields):
     """Past states of N agents over HISTORY_STEPS steps. Row 0 is the ego.
 
     heading is the yaw of each agent's forward axis in the ego frame, counter-clockwise
@@ -53,8 +74,8 @@ class AgentHistory:
         return self.valid[:, -1]
 
 
-@dataclass(frozen=True)
-class VectorMap:
+@dataclass(frozen=True, eq=False)
+class VectorMap(ArrayFields):
     """M map elements, each a polyline of MAP_POINTS vertices.
 
     Ped crossings are closed polygons whose first and last vertex coincide.
@@ -83,8 +104,8 @@ class VectorMap:
         )
 
 
-@dataclass(frozen=True)
-class CameraFrame:
+@dataclass(frozen=True, eq=False)
+class CameraFrame(ArrayFields):
     """K synchronised pinhole camera images with their calibration.
 
     Camera axes follow OpenCV (x right, y down, z forward); cam_to_ego maps camera
@@ -98,8 +119,8 @@ class CameraFrame:
     depth: np.ndarray | None = None  # (K, H, W) z-depth in metres, 0 where there is sky
 
 
-@dataclass(frozen=True)
-class Forecast:
+@dataclass(frozen=True, eq=False)
+class Forecast(ArrayFields):
     """Multimodal future trajectories for N agents, in the ego frame at prediction time."""
 
     track_ids: np.ndarray  # (N,) int64

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, fields
+from typing import ClassVar
 
 import numpy as np
 
@@ -19,7 +20,12 @@ from .types import HISTORY_STEPS, AgentHistory
 
 @dataclass(frozen=True)
 class WorldState:
-    """Every vehicle on the road at one step, world frame; row 0 is the ego."""
+    """Every vehicle on the road at one step, world frame; row 0 is the ego.
+
+    Every field is per vehicle (first axis V) except those in ``SCENE_FIELDS``.
+    """
+
+    SCENE_FIELDS: ClassVar[tuple[str, ...]] = ("step",)
 
     step: int
     track_ids: np.ndarray  # (V,) int64, ascending: the ego (id 0) first
@@ -29,13 +35,38 @@ class WorldState:
     size: np.ndarray  # (V, 2) length, width
     crashed: np.ndarray  # (V,) bool
 
-    def as_dict(self) -> dict:
-        """Plain arrays (for ``info``, where Gymnasium compares and vector envs merge)."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+    @property
+    def num_vehicles(self) -> int:
+        return len(self.track_ids)
+
+    def as_dict(self, pad_to: int | None = None) -> dict:
+        """Plain arrays (for ``info``, where Gymnasium compares and vector envs stack them).
+
+        With ``pad_to``, every per-vehicle array (first axis = number of vehicles) is padded
+        to that many rows (track id -1, zeros elsewhere) and ``count`` says how many are
+        real, so states with different numbers of vehicles have one shape.
+        """
+        out = {"count": np.int64(self.num_vehicles)}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if pad_to is not None and f.name not in self.SCENE_FIELDS:
+                if self.num_vehicles > pad_to:
+                    raise ValueError(f"{self.num_vehicles} vehicles exceed max_world_vehicles={pad_to}: raise that env option")
+                padded = np.full((pad_to,) + value.shape[1:], -1 if f.name == "track_ids" else 0, value.dtype)
+                padded[: self.num_vehicles] = value
+                value = padded
+            out[f.name] = value
+        return out
 
     @classmethod
     def from_dict(cls, data: dict) -> "WorldState":
-        return cls(**{f.name: data[f.name] for f in fields(cls)})
+        """The state back from :meth:`as_dict` (padded or not)."""
+        n = int(data["count"]) if "count" in data else len(data["track_ids"])
+        values = {}
+        for f in fields(cls):
+            value = data[f.name]
+            values[f.name] = value if f.name in cls.SCENE_FIELDS else value[:n]
+        return cls(**values)
 
     @property
     def ego_pose(self) -> np.ndarray:

@@ -19,9 +19,9 @@ import gymnasium as gym
 import numpy as np
 
 from .observation import agent_history, camera_frame, vector_map
-from .perception import Perception
+from .perception import Perception, decoded_classes
 from .predictor import INPUTS, Predictor, PredictionInputs, make_predictor, validate_forecast
-from .types import AgentHistory, CameraFrame, Forecast, VectorMap
+from .types import AgentHistory, CameraFrame, Forecast, MapClass, VectorMap
 
 MAP_SOURCES = ("gt", "perception")
 MAP_INPUTS = frozenset({"vector_map", "map_uncertainty"})
@@ -41,6 +41,18 @@ def in_range_targets(history: AgentHistory, x_range: tuple[float, float], y_rang
     x, y = history.xy[:, -1, 0], history.xy[:, -1, 1]
     inside = history.present & (x >= x_range[0]) & (x < x_range[1]) & (y >= y_range[0]) & (y < y_range[1])
     return history.track_ids[inside]
+
+
+def check_map_classes(name: str, predictor: Predictor, perception) -> None:
+    """Refuse a predictor whose needed map classes the perception decoder never produces."""
+    produced = decoded_classes(perception)
+    missing = set(predictor.map_classes) - produced if produced is not None else set()
+    if missing:
+        need = ", ".join(MapClass(c).name.lower() for c in sorted(missing))
+        has = ", ".join(MapClass(c).name.lower() for c in sorted(produced))
+        model = getattr(perception, "name", type(perception).__name__)
+        raise ValueError(f"predictor {name!r} needs {need} map elements, but the map model {model!r} decodes only {has}; "
+                         f"use a model that decodes them (e.g. checkpoints/maptrv2-cl.pt) or map_source='gt'")
 
 
 def _map_view(vmap: VectorMap, uncertainty: bool, source: str, predictor: str) -> VectorMap:
@@ -87,6 +99,8 @@ class ForecastingModule:
                 raise ValueError(f"predictor {name!r} requires BEV features, which need a perception module")
             if predictor.requires & MAP_INPUTS and map_source == "gt" and not gt_map:
                 raise ValueError(f"predictor {name!r} requires a vector map but the env has gt_map=False and map_source='gt'")
+            if predictor.requires & MAP_INPUTS and map_source == "perception":
+                check_map_classes(name, predictor, perception)
         self.predictors = dict(predictors)
         self.perception = perception
         self.map_source = map_source
@@ -156,22 +170,25 @@ class ForecastingModule:
         )
 
 
-class ForecastingWrapper(gym.Wrapper):
+class ForecastingWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Runs the forecasting module on every observation of a bevenv env.
 
     ``info["forecast"]`` is the validated Forecast for every agent present inside the
-    perception range; ``info["timings"]`` holds the env's stages (sim, history, map, render)
-    and the module's (encode, decode, predict), in milliseconds. ``map_source`` picks the
-    map the predictor sees: the privileged GT map (an upper bound) or the perception
-    module's decoded one.
+    perception range (it compares array by array, so ``info`` stays deterministic, as
+    Gymnasium's checker demands). ``last_timings`` holds the last step's milliseconds: the
+    env's stages (sim, history, map, render) and the module's (encode, decode, predict).
+    ``map_source`` picks the map the predictor sees: the privileged GT map (an upper bound)
+    or the perception module's decoded one.
     """
 
     def __init__(self, env: gym.Env, predictor: Predictor | str, perception: Perception | None = None,
                  map_source: str = "gt"):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, predictor=predictor, perception=perception, map_source=map_source)
+        gym.Wrapper.__init__(self, env)
         self.predictor = make_predictor(predictor) if isinstance(predictor, str) else predictor
         self.predictor_name = predictor if isinstance(predictor, str) else self.predictor.name  # named in errors
         self.module = ForecastingModule.for_env(env, {self.predictor_name: self.predictor}, perception, map_source)
+        self.last_timings: dict[str, float] = {}
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -185,5 +202,5 @@ class ForecastingWrapper(gym.Wrapper):
     def _with_forecast(self, obs: dict, info: dict) -> dict:
         out = self.module(obs)
         name = self.predictor_name
-        timings = {**self.env.unwrapped.last_timings, **out.timings, "predict": out.predict_ms[name]}
-        return {**info, "forecast": out.forecasts[name], "timings": timings}
+        self.last_timings = {**self.env.unwrapped.last_timings, **out.timings, "predict": out.predict_ms[name]}
+        return {**info, "forecast": out.forecasts[name]}

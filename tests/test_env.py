@@ -130,6 +130,11 @@ def test_bad_input_errors_list_what_is_accepted():
         gym.make("bevenv/Highway-v0", action="joystick")
     with pytest.raises(ValueError, match="image_size"):
         gym.make("bevenv/Highway-v0", image_size=(3, 3))
+    bad_options = {"depth": "yes", "gt_map": "no", "agent_radius": -5, "image_size": "160x96", "max_agents": 2.5,
+                   "x_range": (5, 10), "y_range": "wide", "max_world_vehicles": 0, "substeps": True}
+    for name, value in bad_options.items():
+        with pytest.raises(ValueError, match=name):
+            gym.make("bevenv/Highway-v0", **{name: value})
     env = gym.make("bevenv/Highway-v0")
     env.reset(seed=0)
     with pytest.raises(ValueError, match="Discrete"):
@@ -139,13 +144,34 @@ def test_bad_input_errors_list_what_is_accepted():
     env.close()
 
 
-def test_async_vector_env():
-    envs = gym.make_vec("bevenv/Roundabout-v0", num_envs=2, vectorization_mode="async", image_size=(64, 32))
-    obs, info = envs.reset(seed=0)
-    assert obs["cameras"]["images"].shape == (2, 6, 32, 64, 3)
-    obs, reward, terminated, truncated, info = envs.step(np.array([1, 1]))
-    assert reward.shape == (2,) and "world_state" in info
+@pytest.mark.parametrize("mode", ["sync", "async"])
+@pytest.mark.parametrize("env_id", bevenv.ENV_IDS)
+def test_make_vec_stacks_world_states_of_different_sizes(env_id, mode):
+    envs = gym.make_vec(env_id, num_envs=2, vectorization_mode=mode, image_size=(32, 16), max_world_vehicles=64)
+    obs, info = envs.reset(seed=[0, 5])
+    assert obs["cameras"]["images"].shape == (2, 6, 16, 32, 3)
+    for _ in range(3):
+        obs, reward, terminated, truncated, info = envs.step(np.ones(2, np.int64) if envs.single_action_space.shape == ()
+                                                              else np.zeros((2, *envs.single_action_space.shape), np.float32))
+    ws = info["world_state"]
+    assert reward.shape == (2,) and ws["track_ids"].shape == (2, 64)
+    for i in range(2):
+        state = bevenv.world.WorldState.from_dict({k: v[i] for k, v in ws.items() if not k.startswith("_")})
+        assert len(state.track_ids) == ws["count"][i] and state.track_ids[0] == 0 and (ws["track_ids"][i, ws["count"][i]:] == -1).all()
     envs.close()
+
+
+def test_world_state_padding_round_trip():
+    env = gym.make("bevenv/Highway-v0", max_world_vehicles=30)
+    _, info = env.reset(seed=0)
+    state = env.unwrapped.world_state
+    assert info["world_state"]["xy"].shape == (30, 2) and info["world_state"]["count"] == state.num_vehicles
+    back = bevenv.world.WorldState.from_dict(info["world_state"])
+    for name in ("track_ids", "xy", "heading", "velocity", "size", "crashed"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(state, name))
+    with pytest.raises(ValueError, match="max_world_vehicles"):
+        state.as_dict(pad_to=3)
+    env.close()
 
 
 def test_record_video_writes_the_mosaic(tmp_path):

@@ -139,7 +139,7 @@ def test_wrapper_runs_perception_every_step(tmp_path):
     obs, info = env.reset(seed=1)
     for _ in range(2):
         obs, _, _, _, info = env.step(1)
-        assert info["timings"]["encode"] > 0 and info["timings"]["decode"] > 0
+        assert env.last_timings["encode"] > 0 and env.last_timings["decode"] > 0
         assert p.last_timings["backbone"] > 0 and p.last_timings["pv2bev"] > 0
     env.close()
 

@@ -91,14 +91,20 @@ def rollout(env, steps: int = 5):
 
 def test_forecast_and_timings_in_info():
     predictor = Recording()
-    steps = rollout(ForecastingWrapper(make_env(), predictor))
+    env = ForecastingWrapper(make_env(), predictor)
+    obs, info = env.reset(seed=0)
+    steps = [(obs, info)]
+    for _ in range(3):
+        obs, _, _, _, info = env.step(1)
+        steps.append((obs, info))
+        assert set(env.last_timings) == STAGES and all(v >= 0 for v in env.last_timings.values())
+        assert env.last_timings["encode"] == env.last_timings["decode"] == 0.0  # no perception
     assert predictor.resets == 1
     for obs, info in steps:
         f = info["forecast"]
         assert isinstance(f, Forecast) and f.trajectories.shape == (len(f.track_ids), NUM_MODES, FUTURE_STEPS, 2)
         assert 0 in f.track_ids
-        assert set(info["timings"]) == STAGES and all(v >= 0 for v in info["timings"].values())
-        assert info["timings"]["encode"] == info["timings"]["decode"] == 0.0  # no perception
+        assert "timings" not in info  # wall-clock: on the wrapper, so info stays deterministic
     # The target set: exactly the agents present now inside the 30 m x 60 m range.
     obs, info = steps[-1]
     a = obs["agents"]
@@ -122,12 +128,13 @@ def test_only_declared_inputs_are_passed():
 
 def test_perception_feeds_bev_and_its_map():
     perception, predictor = FakePerception(), EverythingRecording()
-    steps = rollout(ForecastingWrapper(make_env(), predictor, perception=perception, map_source="perception"), steps=2)
+    env = ForecastingWrapper(make_env(), predictor, perception=perception, map_source="perception")
+    steps = rollout(env, steps=2)
     assert perception.resets == 1 and perception.encodes == 3
     seen = predictor.seen[-1]
     assert seen.bev.shape == (8, 10, 5) and seen.cameras.images.shape[0] == 6
     assert seen.vector_map.instance_ids.tolist() == [7] and seen.vector_map.laplace_scale is not None
-    assert steps[-1][1]["timings"]["encode"] > 0 and steps[-1][1]["timings"]["decode"] > 0
+    assert env.last_timings["encode"] > 0 and env.last_timings["decode"] > 0
 
 
 def test_map_uncertainty_is_stripped_unless_asked_and_zero_on_gt():
@@ -171,3 +178,29 @@ def test_bad_forecast_is_refused_naming_the_predictor(fault, message):
     env = ForecastingWrapper(make_env(), _broken(fault))
     with pytest.raises(ForecastError, match=f"'broken_stub'.*{message}"):
         rollout(env, steps=1)
+
+
+@pytest.mark.parametrize("env_id", bevenv.ENV_IDS)
+def test_check_env_passes_on_the_wrapped_env_and_its_spec_rebuilds_it(env_id):
+    from gymnasium.utils.env_checker import check_env
+
+    env = ForecastingWrapper(gym.make(env_id, image_size=(32, 16)), "constant_velocity")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env)
+        rebuilt = gym.make(env.spec)
+    assert isinstance(rebuilt, ForecastingWrapper) and rebuilt.predictor_name == "constant_velocity"
+    _, info = rebuilt.reset(seed=0)
+    assert isinstance(info["forecast"], Forecast)
+    env.close()
+    rebuilt.close()
+
+
+def test_lane_following_is_refused_behind_a_map_model_without_centerlines():
+    three_classes = FakePerception()
+    three_classes.map_classes = (0, 1, 2)
+    with pytest.raises(ValueError, match="lane_following.*centerline.*decodes only divider, boundary, ped_crossing"):
+        ForecastingWrapper(make_env(), "lane_following", perception=three_classes, map_source="perception")
+    ForecastingWrapper(make_env(), "lane_following", perception=three_classes, map_source="gt")  # the GT map has them
+    three_classes.map_classes = (0, 1, 2, 3)
+    ForecastingWrapper(make_env(), "lane_following", perception=three_classes, map_source="perception")

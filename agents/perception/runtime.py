@@ -36,6 +36,7 @@ class MapPerception:
             torch.set_num_threads(max(1, threads))
         self.model, self.cfg, self.checkpoint = model_from_checkpoint(checkpoint)
         self.name = self.cfg.name
+        self.map_classes = tuple(self.cfg.classes)  # what the decoder can produce
         self.score_threshold = float(score_threshold)
         self.max_elements = max_elements
         self.last_timings: dict[str, float] = {"backbone": 0.0, "pv2bev": 0.0, "decode": 0.0}

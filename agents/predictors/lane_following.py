@@ -292,6 +292,7 @@ class LaneFollowingPredictor(Predictor):
 
     name = "lane_following"
     requires = frozenset({"history", "vector_map"})
+    map_classes = frozenset({int(MapClass.CENTERLINE)})  # without them it would be constant velocity
 
     def __init__(self, extension: str = "arc"):
         """``extension``: how paths continue where the map ends, "arc" (along the lane's
