@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from .eval.backend import TasksFailed, add_backend_arguments
 from .scenarios import SCENARIOS
 
 
@@ -47,7 +48,7 @@ def _cmd_eval(args) -> int:
     result = evaluate(
         args.scenarios, args.predictors, episodes=args.episodes, seed=args.seed, steps=args.steps,
         workers=args.workers, out=args.out, progress=not args.quiet, env_kwargs={"ego": args.ego},
-        perception=args.perception, map_source=args.map_source,
+        perception=args.perception, map_source=args.map_source, backend=args.backend, ray_address=args.ray_address,
     )
     print(format_table(result.summary))
     print(f"results in {result.out_dir}/: results.jsonl, summary.json, summary.csv")
@@ -108,7 +109,8 @@ def _cmd_generate(args) -> int:
         max_steps=args.steps, frame_stride=args.stride,
         env_options={"image_size": list(args.image_size), "depth": args.depth, "ego": args.ego},
     )
-    manifest = generate(args.out, spec, workers=args.workers, progress=not args.quiet)
+    manifest = generate(args.out, spec, workers=args.workers, progress=not args.quiet, backend=args.backend,
+                        ray_address=args.ray_address)
     print(f"{len(manifest['shards'])} episodes in {args.out}/ (manifest.json lists them)")
     return 0
 
@@ -177,6 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--workers", type=int, default=1)
     gen.add_argument("--out", required=True)
     gen.add_argument("--quiet", action="store_true")
+    add_backend_arguments(gen)
     gen.set_defaults(func=_cmd_generate)
 
     ev = sub.add_parser("eval", help="open-loop forecasting metrics over rollouts; resumes an interrupted run")
@@ -185,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=5, help="per scenario; episode i uses seed + i")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--steps", type=int, default=200, help="step limit per episode")
-    ev.add_argument("--workers", type=int, default=1, help="processes running whole episodes")
+    ev.add_argument("--workers", type=int, default=1, help="processes running whole episodes (with --backend ray: the local Ray's CPUs)")
     ev.add_argument("--out", default="runs/eval", help="results.jsonl, summary.json, summary.csv go here")
     ev.add_argument("--ego", choices=["autopilot", "agent"], default="autopilot",
                     help="who drives the ego: highway-env's IDM/MOBIL (default) or the IDLE meta-action")
@@ -194,6 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .eval.closed_loop import add_closed_loop_arguments
 
     add_closed_loop_arguments(ev)
+    add_backend_arguments(ev)
     ev.set_defaults(func=_cmd_eval)
 
     from .eval.video import add_video_arguments
@@ -248,6 +252,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"bevenv: error: {err}", file=sys.stderr)
         return 2
+    except TasksFailed as err:  # the rest of the run was recorded
+        print(f"bevenv: {err}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -13,21 +13,21 @@ Splits are disjoint by construction: each split draws its episode seeds from its
 
 from __future__ import annotations
 
+import io
 import json
-import multiprocessing as mp
 import os
 import warnings
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from importlib.metadata import version
 from pathlib import Path
+from typing import Sequence
 
 import cv2
 import numpy as np
-from tqdm import tqdm
-
 from . import frames
 from .env import BevEnv, idle_action
+from .eval.backend import Backend, Job, Progress, Resources, as_backend
 from .scenarios import get_scenario
 from .types import FUTURE_STEPS, HISTORY_STEPS
 from .world import WorldState
@@ -128,13 +128,21 @@ def rollout_shard(spec: DatasetSpec, scenario: str, seed: int) -> dict[str, np.n
     return out
 
 
-def write_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """A compressed .npz in memory: workers compress, the driver only writes."""
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
-        np.savez_compressed(f, **arrays)
+        f.write(data)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
 
 
 # ---------------------------------------------------------------------- the whole set
@@ -164,30 +172,34 @@ def _check_or_write_manifest(out_dir: Path, spec: DatasetSpec) -> dict:
     return manifest
 
 
-def _generate_one(job: tuple[DatasetSpec, str, int, str]) -> str:
-    spec, scenario, seed, path = job
-    write_atomic(Path(path), rollout_shard(spec, scenario, seed))
-    return path
+SHARD_RESOURCES = Resources(cpus=1, memory_mb=1024)
 
 
-def generate(out_dir: str | Path, spec: DatasetSpec, workers: int = 1, progress: bool = True) -> dict:
-    """Write the dataset (or its missing shards) to ``out_dir``; returns the manifest."""
+def _shard_in_worker(shard: tuple[str, int], shared) -> bytes:
+    return npz_bytes(rollout_shard(shared["spec"], *shard))
+
+
+def describe_shard(shard: tuple[str, int]) -> str:
+    return f"{shard[0]} episode seed {shard[1]}"
+
+
+def generate(out_dir: str | Path, spec: DatasetSpec, workers: int = 1, progress: bool = True,
+             backend: str | Backend = "local", ray_address: str | None = None) -> dict:
+    """Write the dataset (or its missing shards) to ``out_dir``; returns the manifest.
+    ``backend`` ("local" or "ray") rolls the episodes out; shards are written here only."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest = _check_or_write_manifest(out_dir, spec)
     for stale in out_dir.glob("*.tmp"):  # a shard cut off mid-write
         stale.unlink()
-    jobs = [(spec, s["scenario"], s["seed"], str(out_dir / s["file"])) for s in manifest["shards"] if not (out_dir / s["file"]).exists()]
-    bar = tqdm(total=len(manifest["shards"]), initial=len(manifest["shards"]) - len(jobs), desc="generate", unit="episode", disable=not progress)
-    if workers <= 1:
-        for job in jobs:
-            _generate_one(job)
-            bar.update()
-    else:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for _ in pool.imap_unordered(_generate_one, jobs):
-                bar.update()
+    todo = [(s["scenario"], s["seed"]) for s in manifest["shards"] if not (out_dir / s["file"]).exists()]
+    job = Job(_shard_in_worker, {"spec": spec}, resources=SHARD_RESOURCES, describe=describe_shard)
+    bar = Progress(len(manifest["shards"]), "generate", enabled=progress, initial=len(manifest["shards"]) - len(todo))
+    with as_backend(backend, workers, ray_address) as runs:
+        for (scenario, seed), data in bar.results(runs.run(job, todo)):
+            write_bytes_atomic(out_dir / shard_name(scenario, seed), data)
     bar.close()
+    bar.raise_failures()
     return manifest
 
 
@@ -199,10 +211,11 @@ class FrameDataset:
     shuffled pass over 10,000 frames never holds more than a few episodes in memory.
     """
 
-    def __init__(self, root: str | Path, cache_shards: int = 4):
+    def __init__(self, root: str | Path, cache_shards: int = 4, files: Sequence[str] | None = None):
         self.root = Path(root)
         self.manifest = json.loads((self.root / MANIFEST).read_text())
-        self.files = [s["file"] for s in self.manifest["shards"] if (self.root / s["file"]).exists()]
+        self.files = [s["file"] for s in self.manifest["shards"] if (self.root / s["file"]).exists()
+                      and (files is None or s["file"] in files)]  # ``files``: only these shards
         if not self.files:
             raise ValueError(f"{self.root} has no shards yet; run `bevenv generate` first")
         counts = [len(np.load(self.root / f)["step"]) for f in self.files]

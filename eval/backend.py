@@ -321,6 +321,12 @@ class Progress:
                 yield task, outcome
             self.bar.update()
 
+    def skip(self, where: str, reason: str) -> None:
+        """A task not run because one it depends on failed: a failure of its own."""
+        self.failures.append(TaskFailure(where, reason))
+        tqdm.write(f"failed: {self.failures[-1]}", file=sys.stderr)
+        self.bar.update()
+
     def close(self) -> None:
         self.bar.close()
 

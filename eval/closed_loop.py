@@ -23,7 +23,6 @@ import argparse
 import csv
 import json
 import math
-import multiprocessing
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, fields
@@ -32,7 +31,6 @@ from typing import Mapping, Sequence
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from ..agents.planners import ActionSpec, LatencyBuffer, Planner, RouteProvider, make_planner, parse_latency
 from ..env import BevEnv
@@ -41,8 +39,9 @@ from ..types import Forecast
 from ..world import WorldState
 from ..wrappers import ForecastingModule
 from .metrics.closed_loop import METRICS, STATISTICS, EpisodeTrace, box_corners, closed_loop_metrics, episode_collisions
-from .runner import (RESULTS_FILE, _rewrite, append_records, check_run, load_perception, read_records, resolve_named,
-                     resolve_map_source, resolve_predictors, stack_label)
+from .backend import Backend, Job, Progress, as_backend
+from .runner import (EPISODE_RESOURCES, RESULTS_FILE, _rewrite, append_records, check_run, checkpoint_files, describe_episode,
+                     load_perception, read_records, resolve_named, resolve_map_source, resolve_predictors, stack_label)
 from .summary import CI_METHOD, _json_value, mean_ci95
 
 NO_PREDICTOR = "none"  # the planner drives without forecasts (a control: what forecasts buy)
@@ -413,27 +412,15 @@ class ClosedLoopResult:
     out_dir: Path
 
 
-_WORKER: dict[str, dict] = {"predictors": {}, "planners": {}}
+def _episode_in_worker(task: ClosedLoopTask, shared: Mapping) -> dict:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return run_closed_loop_episode(task, shared["predictors"], shared["planners"])
 
 
-def _init_worker(predictors: dict, planners: dict) -> None:
-    warnings.simplefilter("ignore")
-    _WORKER["predictors"].update(predictors)
-    _WORKER["planners"].update(planners)
-
-
-def _run_in_worker(task: ClosedLoopTask) -> dict:
-    return run_closed_loop_episode(task, _WORKER["predictors"], _WORKER["planners"])
-
-
-def _run_tasks(tasks: list[ClosedLoopTask], predictors: dict, planners: dict, workers: int):
-    if workers == 1 or len(tasks) <= 1:
-        for task in tasks:
-            yield run_closed_loop_episode(task, predictors, planners)
-        return
-    context = multiprocessing.get_context("spawn")
-    with context.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(predictors, planners)) as pool:
-        yield from pool.imap_unordered(_run_in_worker, tasks)
+def describe_closed_loop_episode(task: ClosedLoopTask) -> str:
+    """How a failed episode is reported: the episode and seed, and which stack drove it."""
+    return f"{describe_episode(task)} {task.planner}/{task.label}/{task.latency}"
 
 
 def _resolve_planners(planners: Sequence[str | Planner]) -> dict[str, Planner]:
@@ -460,6 +447,8 @@ def evaluate_closed_loop(
     perception=None,
     map_source: str | None = None,
     progress: bool = True,
+    backend: str | Backend = "local",
+    ray_address: str | None = None,
 ) -> ClosedLoopResult:
     """Run (or resume) a closed-loop evaluation; write results.jsonl, summary.json, summary.csv.
 
@@ -468,7 +457,8 @@ def evaluate_closed_loop(
     ``perception`` (a checkpoint path, e.g. ``checkpoints/maptrv2.pt``, or a Perception) puts
     a perception module in front of the predictors; ``map_source`` ("perception", the
     default with one, or "gt") says which map they see. Records then name the predictor
-    ``<name>@<perception>``.
+    ``<name>@<perception>``. ``backend`` ("local" or "ray", :mod:`bevenv.eval.backend`)
+    runs the episodes; records are written here only.
     """
     map_source = resolve_map_source(perception, map_source)
     scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers)
@@ -503,30 +493,37 @@ def evaluate_closed_loop(
               for mode in (modes if planner.uses_forecasts and pred != NO_PREDICTOR else ["none"])]
     key = lambda s, i, c: (s, seed + i, c[0], label(c[1]), c[2])
     total = len(ref_tasks) + sum(1 for s in scenarios for i in range(episodes) for c in combos if key(s, i, c) not in done)
-    with tqdm(total=total, desc="closed-loop", unit="episode", disable=not progress) as bar:
-        for new in _run_tasks(ref_tasks, resolved, plans, workers):
+    job = Job(_episode_in_worker, {"predictors": resolved, "planners": plans}, checkpoint_files(perception),
+              EPISODE_RESOURCES, describe_closed_loop_episode)
+    bar = Progress(total, "closed-loop", enabled=progress)
+    with as_backend(backend, workers, ray_address) as runs:
+        for _, new in bar.results(runs.run(job, ref_tasks)):
             append_records(path, [new])
             records.append(new)
             done[episode_key(new)] = new
-            bar.update()
-        # Phase 2: every planner x predictor x latency, paired by seed.
+        # Phase 2: every planner x predictor x latency, paired by seed (where the reference ran).
         tasks = []
         for s in scenarios:
             for i in range(episodes):
-                ref = done[(s, seed + i, REFERENCE, REFERENCE_PREDICTOR, "none")]["metrics"]["progress_m"]
+                ref = done.get((s, seed + i, REFERENCE, REFERENCE_PREDICTOR, "none"))
                 for c in combos:
-                    if key(s, i, c) not in done:
-                        tasks.append(task(s, i, *c, ref=ref))
-        for new in _run_tasks(tasks, resolved, plans, workers):
+                    if key(s, i, c) in done:
+                        continue
+                    if ref is None:
+                        bar.skip(describe_closed_loop_episode(task(s, i, *c)), "not run: this seed's reference episode failed")
+                    else:
+                        tasks.append(task(s, i, *c, ref=ref["metrics"]["progress_m"]))
+        for _, new in bar.results(runs.run(job, tasks)):
             append_records(path, [new])
             records.append(new)
-            bar.update()
+    bar.close()
     seeds = range(seed, seed + episodes)
     wanted = {(REFERENCE, REFERENCE_PREDICTOR, "none"), *((c[0], label(c[1]), c[2]) for c in combos)}
     ours = [r for r in records if r["scenario"] in scenarios and r["seed"] in seeds
             and (r["planner"], r["predictor"], r["latency"]) in wanted]
     summary = summarize_closed_loop(ours)
     write_closed_loop_summary(summary, out_dir)
+    bar.raise_failures()
     return ClosedLoopResult(ours, summary, out_dir)
 
 
@@ -574,7 +571,7 @@ def run_closed_loop_command(args) -> int:
     result = evaluate_closed_loop(
         args.scenarios, args.predictors, planners=args.planners, latencies=closed_loop_latencies(args),
         episodes=args.episodes, seed=args.seed, steps=args.steps, workers=args.workers, out=out,
-        sequential=args.sequential, traces=args.traces, progress=not args.quiet,
+        sequential=args.sequential, traces=args.traces, progress=not args.quiet, backend=args.backend, ray_address=args.ray_address,
         perception=getattr(args, "perception", None), map_source=getattr(args, "map_source", None),
     )
     print(format_closed_loop_table(result.summary))

@@ -11,7 +11,6 @@ drops a half-written tail, and runs only what is missing.
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import warnings
 from dataclasses import dataclass, field, replace
@@ -19,13 +18,13 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
-from tqdm import tqdm
 
 from ..env import BevEnv, idle_action
 from ..predictor import Predictor, make_predictor
 from ..scenarios import get_scenario
 from ..world import WorldState
 from ..wrappers import ForecastingModule
+from .backend import Backend, Job, Progress, Resources, as_backend, local_file
 from .forecasting import PROTOCOLS, OpenLoopScorer, sample_means
 from .summary import SummaryRow, summarize, write_summary
 
@@ -132,7 +131,7 @@ def load_perception(perception):
     """A Perception from a checkpoint path (cached per process, one torch thread) or as given."""
     if perception is None or not isinstance(perception, (str, Path)):
         return perception
-    key = str(perception)
+    key = local_file(perception)  # on a Ray worker: its copy, in a folder named by the bytes' hash
     if key not in _PERCEPTION_CACHE:
         from ..agents.perception.runtime import MapPerception
 
@@ -241,26 +240,21 @@ def plan_tasks(scenarios: Sequence[str], predictors: Sequence[str], episodes: in
     return tasks
 
 
-_WORKER_PREDICTORS: dict[str, Predictor] = {}
+EPISODE_RESOURCES = Resources(cpus=1, memory_mb=1024)  # measured: 0.47 GB peak RSS, 0.57 GB with a map model
 
 
-def _init_worker(predictors: dict[str, Predictor]) -> None:
-    _WORKER_PREDICTORS.update(predictors)
+def describe_episode(task) -> str:
+    """How a failed episode is reported: scenario, episode, seed."""
+    return f"{task.scenario} episode {task.episode} (seed {task.seed})"
 
 
-def _run_in_worker(task: EpisodeTask) -> list[dict]:
-    return run_episode(task, {name: _WORKER_PREDICTORS[name] for name in task.predictors})
+def checkpoint_files(perception) -> tuple[str, ...]:
+    """The checkpoint a run ships to its workers (none for an in-memory Perception)."""
+    return (str(perception),) if isinstance(perception, (str, Path)) else ()
 
 
-def _run_tasks(tasks: list[EpisodeTask], predictors: dict[str, Predictor], workers: int):
-    """Yield each task's records as it finishes: in-process, or over spawned workers."""
-    if workers == 1 or len(tasks) <= 1:
-        for task in tasks:
-            yield run_episode(task, {name: predictors[name] for name in task.predictors})
-        return
-    context = multiprocessing.get_context("spawn")
-    with context.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(predictors,)) as pool:
-        yield from pool.imap_unordered(_run_in_worker, tasks)
+def _episode_in_worker(task: EpisodeTask, shared: Mapping) -> list[dict]:
+    return run_episode(task, {name: shared["predictors"][name] for name in task.predictors})
 
 
 def evaluate(
@@ -276,6 +270,8 @@ def evaluate(
     perception: str | None = None,
     map_source: str | None = None,
     progress: bool = True,
+    backend: str | Backend = "local",
+    ray_address: str | None = None,
 ) -> EvalResult:
     """Run (or resume) an open-loop evaluation; write results.jsonl, summary.json and summary.csv.
 
@@ -296,13 +292,16 @@ def evaluate(
     done = {_episode_key(r) for r in records}
     tasks = [replace(task, perception=None if perception is None else str(perception), map_source=map_source)
              for task in plan_tasks(scenarios, list(resolved), episodes, seed, steps, env_kwargs, done)]
-    with tqdm(total=len(tasks), desc="eval", unit="episode", disable=not progress) as bar:
-        for new in _run_tasks(tasks, resolved, workers):
+    job = Job(_episode_in_worker, {"predictors": resolved}, checkpoint_files(perception), EPISODE_RESOURCES, describe_episode)
+    bar = Progress(len(tasks), "eval", enabled=progress)
+    with as_backend(backend, workers, ray_address) as runs:
+        for _, new in bar.results(runs.run(job, tasks)):
             append_records(path, new)
             records += new
-            bar.update()
+    bar.close()
     seeds = range(seed, seed + episodes)
     ours = [r for r in records if r["scenario"] in scenarios and r["predictor"] in resolved and r["seed"] in seeds]
     summary = summarize(ours)
     write_summary(summary, out_dir)
+    bar.raise_failures()
     return EvalResult(ours, summary, out_dir)

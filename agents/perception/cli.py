@@ -12,6 +12,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from ...eval.backend import add_backend_arguments
 from .config import CONFIG_NAMES
 
 
@@ -114,7 +115,8 @@ def _cmd_features(args) -> int:
         out = Path(data) / "features" / Path(args.checkpoint).stem if args.out is None else Path(args.out)
         spec = FeatureSpec(checkpoint=str(args.checkpoint), sample_stride=args.sample_stride,
                            score_threshold=args.score_threshold, max_elements=args.max_elements)
-        path = cache_features(data, out, spec, threads=args.threads, progress=not args.quiet)
+        path = cache_features(data, out, spec, threads=args.threads, progress=not args.quiet, workers=args.workers,
+                              backend=args.backend, ray_address=args.ray_address)
         print(f"features: {path}")
     return 0
 
@@ -188,8 +190,10 @@ def add_commands(sub) -> None:
     fe.add_argument("--sample-stride", type=int, default=2, help="keep every n-th frame with full history and future")
     fe.add_argument("--score-threshold", type=float, default=0.3)
     fe.add_argument("--max-elements", type=int, default=40)
-    fe.add_argument("--threads", type=int, default=1)
+    fe.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    fe.add_argument("--workers", type=int, default=1, help="processes, each running whole episodes")
     fe.add_argument("--quiet", action="store_true")
+    add_backend_arguments(fe)
     fe.set_defaults(func=_cmd_features)
 
     fi = sub.add_parser("bev-figure", help="the paper's BEV picture: PCA of the BEV features, GT map drawn over")

@@ -20,13 +20,12 @@ behind them and the full 3 s future ahead (``sample_steps``).
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
-
-from bevenv.dataset import MANIFEST, FrameDataset, write_atomic
+from bevenv.dataset import MANIFEST, FrameDataset, npz_bytes, write_bytes_atomic
+from bevenv.eval.backend import Backend, Job, Progress, Resources, as_backend, local_file
 from bevenv.types import FUTURE_STEPS, HISTORY_STEPS, CameraFrame
 
 from .runtime import MapPerception
@@ -120,19 +119,47 @@ def _check_or_write_manifest(out_dir: Path, manifest: dict) -> None:
     path.write_text(json.dumps(manifest, indent=1))
 
 
+FEATURE_RESOURCES = Resources(cpus=1, memory_mb=2048)
+_PERCEPTIONS: dict[tuple, MapPerception] = {}  # per worker process
+
+
+def _perception(spec: FeatureSpec, threads: int) -> MapPerception:
+    """The map model, loaded once per process (on a Ray worker: from its shipped checkpoint)."""
+    key = (local_file(spec.checkpoint), spec.score_threshold, spec.max_elements, threads)
+    if key not in _PERCEPTIONS:
+        _PERCEPTIONS.clear()
+        _PERCEPTIONS[key] = MapPerception(key[0], score_threshold=spec.score_threshold, threads=threads,
+                                          max_elements=spec.max_elements)
+    return _PERCEPTIONS[key]
+
+
+def _shard_in_worker(name: str, shared) -> bytes:
+    frames = FrameDataset(shared["data"], cache_shards=1, files=[name])
+    (_, rows), = frames.episodes()
+    return npz_bytes(episode_features(_perception(shared["spec"], shared["threads"]), frames, rows, shared["spec"]))
+
+
 def cache_features(data_root: str | Path, out_dir: str | Path, spec: FeatureSpec, threads: int = 1,
-                   progress: bool = True) -> Path:
-    """Write ``out_dir/<shard>.npz`` for every shard of ``data_root``; skip the ones done."""
+                   progress: bool = True, workers: int = 1, backend: str | Backend = "local",
+                   ray_address: str | None = None) -> Path:
+    """Write ``out_dir/<shard>.npz`` for every shard of ``data_root``; skip the ones done.
+    One task per shard on ``backend`` (each worker reads the dataset at ``data_root``, so on
+    a cluster that path must be on a shared filesystem); shards are written here only."""
     frames = FrameDataset(data_root, cache_shards=1)
-    perception = MapPerception(spec.checkpoint, score_threshold=spec.score_threshold, threads=threads,
-                               max_elements=spec.max_elements)
+    perception = _perception(spec, threads)
     out_dir = Path(out_dir)
     ckpt = perception.checkpoint
     _check_or_write_manifest(out_dir, {
         "format": FEATURES_FORMAT, "config": perception.cfg.name, "checkpoint_step": int(ckpt.get("step", 0)),
         "data": str(Path(data_root)), **asdict(spec),
     })
-    todo = [(name, rows) for name, rows in frames.episodes() if not (out_dir / name).exists()]
-    for name, rows in tqdm(todo, desc=f"features {perception.name}", unit="episode", disable=not progress):
-        write_atomic(out_dir / name, episode_features(perception, frames, rows, spec))
+    todo = [name for name, _ in frames.episodes() if not (out_dir / name).exists()]
+    job = Job(_shard_in_worker, {"spec": spec, "data": str(Path(data_root).resolve()), "threads": threads},
+              (spec.checkpoint,), replace(FEATURE_RESOURCES, cpus=threads), describe=lambda name: f"shard {name}")
+    bar = Progress(len(todo), f"features {perception.name}", enabled=progress)
+    with as_backend(backend, workers, ray_address) as runs:
+        for name, data in bar.results(runs.run(job, todo)):
+            write_bytes_atomic(out_dir / name, data)
+    bar.close()
+    bar.raise_failures()
     return out_dir
