@@ -86,7 +86,8 @@ def _cmd_paper_table(args) -> int:
                      seeds=args.seeds, headline=tuple(args.headline), steps=args.steps, max_minutes=args.max_minutes,
                      out=args.out, threads=args.threads)
     reference = run_reference(plan, progress=not args.quiet)
-    results = build(plan, progress=not args.quiet, train=not args.report)
+    results = build(plan, progress=not args.quiet, train=not args.report, workers=args.workers, backend=args.backend,
+                    ray_address=args.ray_address)
     print(format_table(results, reference, "all"))
     if args.doc:
         print(f"table written to {write_markdown(results, reference, plan, args.doc, command_line())}")
@@ -236,6 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
     table.add_argument("--doc", default="docs/prediction_table.md", help="write the markdown table here")
     table.add_argument("--report", action="store_true", help="train nothing: the table of the runs finished so far")
     table.add_argument("--quiet", action="store_true")
+    table.add_argument("--workers", type=int, default=1, help="training runs at once (each of --threads threads)")
+    add_backend_arguments(table)
     table.set_defaults(func=_cmd_paper_table)
 
     video = sub.add_parser("video", help="an mp4 of one closed-loop episode: cameras, forecasts and the chosen plan")

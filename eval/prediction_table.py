@@ -18,7 +18,7 @@ import json
 import os
 import shlex
 import sys
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
@@ -27,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..predictor import Predictor, make_predictor, validate_forecast
+from .backend import Backend, Job, Progress, Resources, as_backend
 from .forecasting import PROTOCOLS
 from .metrics import open_loop_metrics
 
@@ -107,17 +108,8 @@ def _features(root: str, config: str) -> Path:
     return path
 
 
-def run_one(plan: TablePlan, config: str | None, setup: str, seed: int, progress: bool) -> dict:
-    """Train (or resume) one predictor and score it on the test split; cached in scores.json.
-    None when another builder holds the run."""
-    run_dir = Path(plan.out) / (config or "gt") / setup / f"seed{seed}"
-    scores_path = run_dir / "scores.json"
-    if scores_path.exists():
-        return json.loads(scores_path.read_text())
-    with _claim(run_dir) as mine:
-        if not mine:
-            return None  # another builder is training it
-        return _train_and_score(plan, config, setup, seed, run_dir, progress)
+def run_dir_of(plan: TablePlan, config: str | None, setup: str, seed: int) -> Path:
+    return Path(plan.out) / (config or "gt") / setup / f"seed{seed}"
 
 
 def _alive(pid_text: str) -> bool:
@@ -157,6 +149,7 @@ def _claim(run_dir: Path):
 
 
 def _train_and_score(plan: TablePlan, config: str | None, setup: str, seed: int, run_dir: Path, progress: bool) -> dict:
+    """Train (resuming a checkpoint in ``run_dir``) and score one run; returns its record."""
     from ..agents.predictors.hivt.config import HivtConfig
     from ..agents.predictors.hivt.data import load_samples
     from ..agents.predictors.hivt.predictor import HivtPredictor
@@ -176,9 +169,7 @@ def _train_and_score(plan: TablePlan, config: str | None, setup: str, seed: int,
     del train
     test = load_samples(plan.test, features(plan.test), setup)
     scores = means(score_samples(HivtPredictor(run_dir / "checkpoint.pt"), test, progress=progress, desc=f"{config} {setup}"))
-    record = {"config": config, "setup": setup, "seed": seed, "train": summary, "scores": scores}
-    _write_json(run_dir / "scores.json", record)
-    return record
+    return {"config": config, "setup": setup, "seed": seed, "train": summary, "scores": scores}
 
 
 def run_reference(plan: TablePlan, progress: bool) -> dict:
@@ -196,26 +187,54 @@ def run_reference(plan: TablePlan, progress: bool) -> dict:
     return record
 
 
-def build(plan: TablePlan, progress: bool = True, train: bool = True) -> dict:
+RUN_RESOURCES = Resources(cpus=1, memory_mb=4096)  # CPUs: the plan's threads; the trainer runs on CPU only
+
+
+def _run_in_worker(run: tuple[str | None, str, int], shared) -> dict:
+    plan = shared["plan"]
+    return _train_and_score(plan, *run, run_dir_of(plan, *run), shared["progress"])
+
+
+def describe_run(run: tuple[str | None, str, int]) -> str:
+    config, setup, seed = run
+    return f"{config or 'gt'} {setup} seed {seed}"
+
+
+def build(plan: TablePlan, progress: bool = True, train: bool = True, workers: int = 1,
+          backend: str | Backend = "local", ray_address: str | None = None) -> dict:
     """Every run of the plan (trained unless done; with ``train=False`` only the finished
-    ones) -> {(config, setup): [records over seeds]}."""
-    jobs = [(None, "gt-map", 0)] if "gt-map" in plan.setups else []  # needs no map model: one run
-    jobs += [(c, setup, s) for c in plan.configs for setup in plan.setups if setup != "gt-map"
+    ones) -> {(config, setup): [records over seeds]}.
+
+    One task per training run on ``backend``; the worker trains in the run's folder (on a
+    cluster: a filesystem every node mounts, as for the datasets), resuming its checkpoint
+    after a crash, and this process claims each run and writes its ``scores.json``."""
+    runs = [(None, "gt-map", 0)] if "gt-map" in plan.setups else []  # needs no map model: one run
+    runs += [(c, setup, s) for c in plan.configs for setup in plan.setups if setup != "gt-map"
              for s in plan.seeds_for(c)]
-    results: dict = {}
-    busy = []
-    for config, setup, seed in tqdm(jobs, desc="paper-table", unit="run", disable=not progress):
-        done = Path(plan.out) / (config or "gt") / setup / f"seed{seed}" / "scores.json"
-        if not train and not done.exists():
-            busy.append(f"{config} {setup} seed {seed}")
-            continue
-        record = run_one(plan, config, setup, seed, progress)
-        if record is None:
-            busy.append(f"{config} {setup} seed {seed}")
-        else:
-            results.setdefault((config, setup), []).append(record)
+    scores_of = lambda run: run_dir_of(plan, *run) / "scores.json"
+    records = {run: json.loads(scores_of(run).read_text()) for run in runs if scores_of(run).exists()}
+    busy = [run for run in runs if run not in records and not train]
+    with ExitStack() as claims:
+        mine = []
+        for run in runs:
+            if run not in records and train:
+                (mine if claims.enter_context(_claim(run_dir_of(plan, *run))) else busy).append(run)
+        in_process = backend == "local" and workers == 1
+        job = Job(_run_in_worker, {"plan": plan, "progress": progress and in_process},
+                  resources=replace(RUN_RESOURCES, cpus=plan.threads), describe=describe_run)
+        bar = Progress(len(runs), "paper-table", "run", progress, initial=len(runs) - len(mine))
+        with as_backend(backend, workers, ray_address) as executor:
+            for run, record in bar.results(executor.run(job, mine)):
+                _write_json(scores_of(run), record)
+                records[run] = record
+        bar.close()
     if busy:
-        print(f"paper-table: not finished (left out of the table): {', '.join(busy)}", file=sys.stderr)
+        print(f"paper-table: not finished (left out of the table): {', '.join(map(describe_run, busy))}", file=sys.stderr)
+    bar.raise_failures()
+    results: dict = {}
+    for run in runs:  # the plan's order, whatever order the runs finished in
+        if run in records:
+            results.setdefault(run[:2], []).append(records[run])
     return results
 
 
