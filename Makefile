@@ -28,7 +28,13 @@ run: setup
 	$(BEVENV) eval --closed-loop --scenarios Roundabout,Intersection --predictors $(STACK),constant_velocity \
 		--perception $(PERCEPTION) --seed $(TEST_SEED) --latency none,300 --episodes 2 --steps 100 --workers 2 --out runs/main/closed_loop
 
-test: setup
+# The tests run with the Ray extra too, so the Ray backend's tests run rather than skip
+# (about 10 s more on a fresh venv; the core install stays without Ray).
+$(VENV)/.ray: $(VENV)/.installed
+	$(PY) -m pip install --quiet -e ".[test,ray]"
+	touch $@
+
+test: setup $(VENV)/.ray
 	$(PY) -m pytest
 
 MAP_MODELS := maptr maptrv2 maptrv2-cl streammapnet

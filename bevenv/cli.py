@@ -79,6 +79,18 @@ def _cmd_bench_stack(args) -> int:
     return 0
 
 
+def _cmd_bench_backend(args) -> int:
+    from .eval.backend import ray_available
+    from .eval.bench_backend import format_backend_bench, run_backend_bench
+
+    if not ray_available():
+        raise ValueError("bench-backend compares with Ray: pip install 'bevenv[ray]'")
+    bench = run_backend_bench(args.scenarios, args.predictors, episodes=args.episodes, steps=args.steps,
+                              workers=args.workers, repeats=args.repeats, seed=args.seed)
+    print(format_backend_bench(bench, args.workers))
+    return 0
+
+
 def _cmd_paper_table(args) -> int:
     from .eval.prediction_table import TablePlan, build, command_line, format_table, run_reference, write_markdown
 
@@ -116,11 +128,19 @@ def _cmd_generate(args) -> int:
     return 0
 
 
-def _seed_list(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seeds must be comma-separated integers, got {text!r}") from None
+def _int_list(what: str):
+    """An argparse type: comma-separated integers, the error naming ``what`` they are."""
+
+    def parse(text: str) -> list[int]:
+        try:
+            return [int(x) for x in text.split(",") if x.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be comma-separated integers, got {text!r}") from None
+
+    return parse
+
+
+_seed_list = _int_list("seeds")
 
 
 def _cmd_gallery(args) -> int:
@@ -221,6 +241,16 @@ def build_parser() -> argparse.ArgumentParser:
     stack.add_argument("--figure", default="docs/figures/runtime.png", help="the runtime-scaling figure")
     stack.add_argument("--quiet", action="store_true")
     stack.set_defaults(func=_cmd_bench_stack)
+
+    bb = sub.add_parser("bench-backend", help="episodes/min of the local and the Ray backend at 1 and 2 workers, side by side")
+    bb.add_argument("--scenarios", type=_names, default=["Roundabout"])
+    bb.add_argument("--predictors", type=_names, default=["constant_velocity"])
+    bb.add_argument("--episodes", type=int, default=8, help="per scenario and run")
+    bb.add_argument("--steps", type=int, default=100)
+    bb.add_argument("--workers", type=_int_list("worker counts"), default=[1, 2], help="comma-separated worker counts")
+    bb.add_argument("--repeats", type=int, default=3, help="runs of every configuration (medians reported)")
+    bb.add_argument("--seed", type=int, default=0)
+    bb.set_defaults(func=_cmd_bench_backend)
 
     table = sub.add_parser("paper-table", help="the paper's table: train and score every map model x map setup (resumable)")
     table.add_argument("--train", default="data/pred_train", help="prediction training split (with features/<config>/)")

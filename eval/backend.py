@@ -238,7 +238,7 @@ class RayBackend:
             try:
                 ray.init(address="auto", **options)
             except ConnectionError:
-                ray.init(num_cpus=self.workers, **options)
+                ray.init(address="local", num_cpus=self.workers, **options)
                 self._started = True
         else:
             try:

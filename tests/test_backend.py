@@ -85,7 +85,7 @@ def ray_cluster():
 
     for module in (sys.modules[__name__], backend_tasks):  # workers need not import tests/
         cloudpickle.register_pickle_by_value(module)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield backend_module.RayBackend()
     ray.shutdown()
 
