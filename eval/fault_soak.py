@@ -1,0 +1,127 @@
+"""Fault soak: Ray evaluations with a random busy worker SIGKILLed mid-run, checked record by record.
+
+Each run evaluates the same episodes on a local Ray of 2 CPUs while a killer thread, at a
+random moment, SIGKILLs one of this Ray session's workers that is running an episode (its
+process title is ``ray::<task function>``). The run's ``results.jsonl`` must then hold
+every (scenario, seed, predictor, protocol) exactly once, equal to a reference run on the
+local backend (timings aside). Run it with::
+
+    python -m bevenv.eval.fault_soak --runs 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import tempfile
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+from .backend import RayBackend
+from .runner import RESULTS_FILE, _episode_in_worker, evaluate
+
+TASK_TITLE = f"ray::{_episode_in_worker.__name__}"
+
+
+@dataclass(frozen=True)
+class SoakRun:
+    killed: int | None  # pid of the worker killed, None when no episode was running at that moment
+    records: int
+    duplicated: int
+    lost: int
+    differing: int  # records present but not equal to the reference's
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0].decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _parent(pid: int) -> int:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return -1
+
+
+def busy_workers(raylet: int) -> list[int]:
+    """This Ray session's worker processes that are running an episode right now."""
+    pids = [int(p) for p in os.listdir("/proc") if p.isdigit()]
+    return [p for p in pids if _cmdline(p).startswith(TASK_TITLE) and _parent(p) == raylet]
+
+
+def _raylet_pid() -> int:
+    """The raylet of the Ray this driver started: the parent of its workers."""
+    import ray
+
+    return ray.get(ray.remote(lambda: os.getppid()).options(num_cpus=0).remote())
+
+
+def _kill_one_later(raylet: int, delay: float, killed: list) -> None:
+    time.sleep(delay)
+    workers = busy_workers(raylet)
+    if workers:
+        pid = random.choice(workers)
+        os.kill(pid, signal.SIGKILL)
+        killed.append(pid)
+
+
+def _key(r: dict) -> tuple:
+    return r["scenario"], r["seed"], r["predictor"], r["protocol"]
+
+
+def _strip(r: dict) -> str:
+    return json.dumps({k: v for k, v in r.items() if k != "timings_ms"}, sort_keys=True)
+
+
+def soak(runs: int, episodes: int = 6, steps: int = 60, seed: int = 0, max_delay_s: float = 8.0) -> list[SoakRun]:
+    import ray
+
+    settings = dict(episodes=episodes, steps=steps, seed=seed, progress=False)
+    scenarios, predictors = ["Roundabout"], ["constant_velocity"]
+    with tempfile.TemporaryDirectory() as tmp:
+        reference = {_key(r): _strip(r) for r in evaluate(scenarios, predictors, out=Path(tmp) / "local", **settings).records}
+        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+        raylet = _raylet_pid()
+        out = []
+        for k in range(runs):
+            killed: list[int] = []
+            killer = threading.Thread(target=_kill_one_later, args=(raylet, random.uniform(1.0, max_delay_s), killed))
+            killer.start()
+            folder = Path(tmp) / f"ray{k}"
+            evaluate(scenarios, predictors, out=folder, backend=RayBackend(), workers=2, **settings)
+            killer.join()
+            records = [json.loads(line) for line in (folder / RESULTS_FILE).read_text().splitlines()]
+            counts = Counter(_key(r) for r in records)
+            out.append(SoakRun(killed[0] if killed else None, len(records), sum(c - 1 for c in counts.values() if c > 1),
+                               len(set(reference) - set(counts)),
+                               sum(1 for r in records if _key(r) in reference and _strip(r) != reference[_key(r)])))
+            print(f"run {k + 1}/{runs}: {out[-1]}", flush=True)
+        ray.shutdown()
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--episodes", type=int, default=6)
+    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--max-delay", type=float, default=8.0, help="kill at a uniform random moment in [1, this] s")
+    args = parser.parse_args()
+    results = soak(args.runs, args.episodes, args.steps, max_delay_s=args.max_delay)
+    hit = [r for r in results if r.killed is not None]
+    print(f"{len(results)} runs, {len(hit)} with a worker killed mid-episode; "
+          f"lost {sum(r.lost for r in results)}, duplicated {sum(r.duplicated for r in results)}, "
+          f"differing {sum(r.differing for r in results)} records")
+
+
+if __name__ == "__main__":
+    main()
