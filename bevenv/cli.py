@@ -47,7 +47,7 @@ def _cmd_eval(args) -> int:
     result = evaluate(
         args.scenarios, args.predictors, episodes=args.episodes, seed=args.seed, steps=args.steps,
         workers=args.workers, out=args.out, progress=not args.quiet, env_kwargs={"ego": args.ego},
-        perception=args.perception, map_source=args.map_source,
+        perception=args.perception, map_source=args.map_source, overwrite=args.overwrite,
     )
     print(format_table(result.summary))
     print(f"results in {result.out_dir}/: results.jsonl, summary.json, summary.csv")
@@ -137,7 +137,8 @@ def _cmd_video(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="bevenv", description=__doc__)
+    parser = argparse.ArgumentParser(prog="bevenv", description=__doc__,
+                                     epilog="--debug anywhere on the line: tracebacks instead of one-line errors")
     sub = parser.add_subparsers(dest="command", required=True)
     all_scenarios = ",".join(SCENARIOS)
 
@@ -190,6 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--ego", choices=["autopilot", "agent"], default="autopilot",
                     help="who drives the ego: highway-env's IDM/MOBIL (default) or the IDLE meta-action")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.add_argument("--overwrite", action="store_true",
+                    help="replace records in --out that another producer (code, checkpoint, options) made under the same names")
     ev.add_argument("--no-figures", dest="figures", action="store_false", help="skip the forecast figure per scenario")
     from .eval.closed_loop import add_closed_loop_arguments
 
@@ -240,13 +243,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def describe(err: BaseException) -> str:
+    """One line for an expected failure: the file and what is wrong with it."""
+    if isinstance(err, OSError) and err.filename is not None:
+        return f"{err.filename}: {err.strerror or err}"
+    return str(err)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    """Expected failures (bad input, unreadable or wrong files, unwritable output) end in
+    one line ``bevenv: error: ...`` and exit status 2; ``--debug`` anywhere on the command
+    line shows the traceback instead."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
+    args = build_parser().parse_args(argv)
     try:
-        args = parser.parse_args(argv)
         return args.func(args)
-    except ValueError as err:
-        print(f"bevenv: error: {err}", file=sys.stderr)
+    except (ValueError, OSError) as err:
+        if debug:
+            raise
+        print(f"bevenv: error: {describe(err)}", file=sys.stderr)
         return 2
 
 

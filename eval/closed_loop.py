@@ -20,7 +20,6 @@ the missing episodes. The summary (mean and 95% Student-t interval over episodes
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import multiprocessing
@@ -41,9 +40,12 @@ from ..types import Forecast
 from ..world import WorldState
 from ..wrappers import ForecastingModule
 from .metrics.closed_loop import METRICS, STATISTICS, EpisodeTrace, box_corners, closed_loop_metrics, episode_collisions
-from .runner import (RESULTS_FILE, _rewrite, append_records, check_run, load_perception, read_records, resolve_named,
-                     resolve_map_source, resolve_predictors, stack_label)
-from .summary import CI_METHOD, _json_value, mean_ci95
+from ..atomic import write_json_atomic
+from .output import OutputLock
+from .provenance import component_fingerprint, producer, refuse_or_drop_stale
+from .runner import (RESULTS_FILE, _rewrite, append_records, check_run, check_stack, load_perception, read_records,
+                     resolve_named, resolve_map_source, resolve_predictors, stack_label)
+from .summary import CI_METHOD, _json_value, mean_ci95, write_rows_csv
 
 NO_PREDICTOR = "none"  # the planner drives without forecasts (a control: what forecasts buy)
 REFERENCE = "reference"
@@ -297,19 +299,31 @@ def run_closed_loop_episode(task: ClosedLoopTask, predictors: Mapping[str, Predi
 
 
 # ---------------------------------------------------------------------- results file
+CLOSED_LOOP_KEYS = ("kind", "scenario", "seed", "planner", "predictor", "latency", "max_steps", "env_kwargs", "metrics")
+
+
 def episode_key(record: dict) -> tuple:
     return record["scenario"], record["seed"], record["planner"], record["predictor"], record["latency"]
 
 
-def load_closed_loop_records(path: Path, max_steps: int, env_kwargs: dict, sequential: bool) -> list[dict]:
-    """Complete records on disk (first copy of each episode); the file is rewritten without the rest."""
+def producer_label(record: dict) -> str:
+    """What a closed-loop record's producer fingerprint is kept under: planner and predictor."""
+    return f"{record.get('planner')}/{record.get('predictor')}"
+
+
+def load_closed_loop_records(path: Path, max_steps: int, env_kwargs: dict, sequential: bool,
+                             producers: dict[str, dict] | None = None, overwrite: bool = False) -> list[dict]:
+    """Complete records on disk (first copy of each episode) from this run's producers
+    (another producer's are refused, or dropped with ``overwrite``); the file is rewritten
+    without the rest."""
     records, torn = read_records(path)
-    if any(r.get("kind") != "closed_loop" for r in records):
+    if any(isinstance(r, dict) and "scenario" in r and r.get("kind") != "closed_loop" for r in records):
         raise ValueError(f"{path} holds open-loop records; give the closed-loop run its own output folder")
+    records, _ = read_records(path, CLOSED_LOOP_KEYS)
     first: dict[tuple, dict] = {}
     for r in records:
         first.setdefault(episode_key(r), r)
-    kept = list(first.values())
+    kept = refuse_or_drop_stale(list(first.values()), producers or {}, path, overwrite, producer_label)
     for r in kept:
         if r["max_steps"] != max_steps or r["env_kwargs"] != env_kwargs or r.get("sequential", False) != sequential:
             raise ValueError(
@@ -397,11 +411,8 @@ def write_closed_loop_summary(rows: list[ClosedLoopRow], out_dir: Path) -> tuple
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path, csv_path = out_dir / "summary.json", out_dir / "summary.csv"
     payload = {"ci": CI_METHOD, "kind": "closed_loop", "rows": [{k: _json_value(v) for k, v in asdict(r).items()} for r in rows]}
-    json_path.write_text(json.dumps(payload, indent=1) + "\n")
-    with csv_path.open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow([f.name for f in fields(ClosedLoopRow)])
-        writer.writerows([getattr(r, f.name) for f in fields(ClosedLoopRow)] for r in rows)
+    write_json_atomic(json_path, payload)
+    write_rows_csv(csv_path, ClosedLoopRow, rows)
     return json_path, csv_path
 
 
@@ -459,6 +470,7 @@ def evaluate_closed_loop(
     traces: bool = False,
     perception=None,
     map_source: str | None = None,
+    overwrite: bool = False,
     progress: bool = True,
 ) -> ClosedLoopResult:
     """Run (or resume) a closed-loop evaluation; write results.jsonl, summary.json, summary.csv.
@@ -468,10 +480,11 @@ def evaluate_closed_loop(
     ``perception`` (a checkpoint path, e.g. ``checkpoints/maptrv2.pt``, or a Perception) puts
     a perception module in front of the predictors; ``map_source`` ("perception", the
     default with one, or "gt") says which map they see. Records then name the predictor
-    ``<name>@<perception>``.
+    ``<name>@<perception>``; each carries the fingerprint of what produced it, and a resume
+    refuses another producer's records under the same names (``overwrite`` replaces them).
     """
     map_source = resolve_map_source(perception, map_source)
-    scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers)
+    scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers, seed=seed)
     is_none = lambda p: isinstance(p, str) and p == NO_PREDICTOR
     named = [p for p in predictors if not is_none(p)]
     resolved = resolve_predictors(named) if named else {}
@@ -482,51 +495,59 @@ def evaluate_closed_loop(
     modes = list(dict.fromkeys(parse_latency(m) for m in latencies)) or ["none"]
     env_kwargs = json.loads(json.dumps(dict(env_kwargs or {})))
     env_kwargs.pop("ego", None)  # the planner decides who drives
+    module = check_stack(resolved, perception, map_source)  # every file read and checked before any work
+    predictor_fps = {name: component_fingerprint(name, p) for name, p in resolved.items()}
+    producers = {f"{pl}/{closed_loop_label(pred, perception, map_source)}":
+                 producer(predictor_fps.get(pred), module if pred in resolved else None,
+                          planner=component_fingerprint(pl, plans[pl]))
+                 for pl in plans for pred in [*order, REFERENCE_PREDICTOR]}
     out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / RESULTS_FILE
-    records = load_closed_loop_records(path, steps, env_kwargs, sequential)
-    done = {episode_key(r): r for r in records}
-    traces_dir = str(out_dir / "traces") if traces else None
+    with OutputLock(out_dir):
+        records = load_closed_loop_records(path, steps, env_kwargs, sequential, producers, overwrite)
+        done = {episode_key(r): r for r in records}
+        traces_dir = str(out_dir / "traces") if traces else None
 
-    def task(scenario, i, planner, predictor, latency, ref=None):
-        return ClosedLoopTask(scenario, i, seed + i, planner, predictor, latency, steps, env_kwargs, ref, sequential,
-                              traces_dir, perception, map_source)
+        def task(scenario, i, planner, predictor, latency, ref=None):
+            return ClosedLoopTask(scenario, i, seed + i, planner, predictor, latency, steps, env_kwargs, ref, sequential,
+                                  traces_dir, perception, map_source)
 
-    label = lambda pred: closed_loop_label(pred, perception, map_source)
+        label = lambda pred: closed_loop_label(pred, perception, map_source)
 
-    # Phase 1: the reference rollouts, whose progress the others are normalised by.
-    ref_tasks = [task(s, i, REFERENCE, REFERENCE_PREDICTOR, "none") for s in scenarios for i in range(episodes)
-                 if (s, seed + i, REFERENCE, REFERENCE_PREDICTOR, "none") not in done]
-    combos = [(name, pred, mode) for name, planner in plans.items() if not planner.autopilot
-              for pred in (order if planner.uses_forecasts else [NO_PREDICTOR])
-              for mode in (modes if planner.uses_forecasts and pred != NO_PREDICTOR else ["none"])]
-    key = lambda s, i, c: (s, seed + i, c[0], label(c[1]), c[2])
-    total = len(ref_tasks) + sum(1 for s in scenarios for i in range(episodes) for c in combos if key(s, i, c) not in done)
-    with tqdm(total=total, desc="closed-loop", unit="episode", disable=not progress) as bar:
-        for new in _run_tasks(ref_tasks, resolved, plans, workers):
-            append_records(path, [new])
-            records.append(new)
-            done[episode_key(new)] = new
-            bar.update()
-        # Phase 2: every planner x predictor x latency, paired by seed.
-        tasks = []
-        for s in scenarios:
-            for i in range(episodes):
-                ref = done[(s, seed + i, REFERENCE, REFERENCE_PREDICTOR, "none")]["metrics"]["progress_m"]
-                for c in combos:
-                    if key(s, i, c) not in done:
-                        tasks.append(task(s, i, *c, ref=ref))
-        for new in _run_tasks(tasks, resolved, plans, workers):
-            append_records(path, [new])
-            records.append(new)
-            bar.update()
-    seeds = range(seed, seed + episodes)
-    wanted = {(REFERENCE, REFERENCE_PREDICTOR, "none"), *((c[0], label(c[1]), c[2]) for c in combos)}
-    ours = [r for r in records if r["scenario"] in scenarios and r["seed"] in seeds
-            and (r["planner"], r["predictor"], r["latency"]) in wanted]
-    summary = summarize_closed_loop(ours)
-    write_closed_loop_summary(summary, out_dir)
+        # Phase 1: the reference rollouts, whose progress the others are normalised by.
+        ref_tasks = [task(s, i, REFERENCE, REFERENCE_PREDICTOR, "none") for s in scenarios for i in range(episodes)
+                     if (s, seed + i, REFERENCE, REFERENCE_PREDICTOR, "none") not in done]
+        combos = [(name, pred, mode) for name, planner in plans.items() if not planner.autopilot
+                  for pred in (order if planner.uses_forecasts else [NO_PREDICTOR])
+                  for mode in (modes if planner.uses_forecasts and pred != NO_PREDICTOR else ["none"])]
+        key = lambda s, i, c: (s, seed + i, c[0], label(c[1]), c[2])
+        total = len(ref_tasks) + sum(1 for s in scenarios for i in range(episodes) for c in combos if key(s, i, c) not in done)
+        with tqdm(total=total, desc="closed-loop", unit="episode", disable=not progress) as bar:
+            for new in _run_tasks(ref_tasks, resolved, plans, workers):
+                new = {**new, "producer": producers[producer_label(new)]}
+                append_records(path, [new])
+                records.append(new)
+                done[episode_key(new)] = new
+                bar.update()
+            # Phase 2: every planner x predictor x latency, paired by seed.
+            tasks = []
+            for s in scenarios:
+                for i in range(episodes):
+                    ref = done[(s, seed + i, REFERENCE, REFERENCE_PREDICTOR, "none")]["metrics"]["progress_m"]
+                    for c in combos:
+                        if key(s, i, c) not in done:
+                            tasks.append(task(s, i, *c, ref=ref))
+            for new in _run_tasks(tasks, resolved, plans, workers):
+                new = {**new, "producer": producers[producer_label(new)]}
+                append_records(path, [new])
+                records.append(new)
+                bar.update()
+        seeds = range(seed, seed + episodes)
+        wanted = {(REFERENCE, REFERENCE_PREDICTOR, "none"), *((c[0], label(c[1]), c[2]) for c in combos)}
+        ours = [r for r in records if r["scenario"] in scenarios and r["seed"] in seeds
+                and (r["planner"], r["predictor"], r["latency"]) in wanted]
+        summary = summarize_closed_loop(ours)
+        write_closed_loop_summary(summary, out_dir)
     return ClosedLoopResult(ours, summary, out_dir)
 
 
@@ -574,7 +595,7 @@ def run_closed_loop_command(args) -> int:
     result = evaluate_closed_loop(
         args.scenarios, args.predictors, planners=args.planners, latencies=closed_loop_latencies(args),
         episodes=args.episodes, seed=args.seed, steps=args.steps, workers=args.workers, out=out,
-        sequential=args.sequential, traces=args.traces, progress=not args.quiet,
+        sequential=args.sequential, traces=args.traces, progress=not args.quiet, overwrite=getattr(args, "overwrite", False),
         perception=getattr(args, "perception", None), map_source=getattr(args, "map_source", None),
     )
     print(format_closed_loop_table(result.summary))

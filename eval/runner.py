@@ -1,11 +1,15 @@
 """The open-loop evaluation runner behind ``bevenv eval``.
 
-Episode i of a scenario is reset with seed ``seed + i`` and driven by a fixed ego action
-(IDLE), so the rollout does not depend on the predictors: every predictor of a run forecasts
-on the same observations (a paired comparison), and a predictor added later sees the same
-rollouts again. Each finished episode appends its records to ``results.jsonl`` (flushed and
-fsynced), one per predictor x protocol; a run started again on the same folder reads them,
-drops a half-written tail, and runs only what is missing.
+Episode i of a scenario is reset with seed ``seed + i``; the ego is driven by highway-env's
+IDM/MOBIL autopilot (``env_kwargs={"ego": "agent"}``: the IDLE meta-action instead), never
+by the forecasts, so the rollout does not depend on the predictors: every predictor of a
+run forecasts on the same observations (a paired comparison), and a predictor added later
+sees the same rollouts again. Each finished episode appends its records to
+``results.jsonl`` (flushed and fsynced), one per predictor x protocol, each with the
+fingerprint of what produced it (``producer``, see :mod:`bevenv.eval.provenance`); a run
+started again on the same folder reads them, drops a half-written tail, refuses records of
+another producer under the same name (``overwrite=True`` replaces them), and runs only
+what is missing. One run at a time may write a folder (:class:`~bevenv.eval.output.OutputLock`).
 """
 
 from __future__ import annotations
@@ -21,15 +25,20 @@ from typing import Mapping, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from ..atomic import write_text_atomic
 from ..env import BevEnv, idle_action
 from ..predictor import Predictor, make_predictor
 from ..scenarios import get_scenario
 from ..world import WorldState
-from ..wrappers import ForecastingModule
+from ..wrappers import MAP_INPUTS, ForecastingModule, check_map_classes
 from .forecasting import PROTOCOLS, OpenLoopScorer, sample_means
+from .output import OutputLock
+from .provenance import component_fingerprint, producer, refuse_or_drop_stale
 from .summary import SummaryRow, summarize, write_summary
 
 RESULTS_FILE = "results.jsonl"
+DEFAULT_EGO = "autopilot"  # the API's and the CLI's: who drives the ego in open-loop runs
+OPEN_LOOP_KEYS = ("scenario", "episode", "seed", "predictor", "protocol", "max_steps", "env_kwargs", "metrics")
 
 
 @dataclass(frozen=True)
@@ -105,8 +114,11 @@ def stack_label(predictor: str, perception=None, map_source: str = "gt") -> str:
     return f"{predictor}@{name}" if map_source == "perception" else f"{predictor}@{name}:gt-map"
 
 
-def check_run(scenarios: Sequence[str], **counts: int) -> list[str]:
-    """The scenarios by their registered names; every count a positive integer, or ValueError."""
+def check_run(scenarios: Sequence[str], seed: int | None = None, **counts: int) -> list[str]:
+    """The scenarios by their registered names; ``seed`` a non-negative integer (numpy's
+    seeding refuses negative ones) and every count a positive integer, or ValueError."""
+    if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool) or seed < 0):
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     for name, value in counts.items():
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
@@ -141,8 +153,10 @@ def load_perception(perception):
 
 
 # ---------------------------------------------------------------------- results file
-def read_records(path: Path) -> tuple[list[dict], bool]:
-    """The complete records of a results file, and whether a half-written tail was dropped."""
+def read_records(path: Path, required: Sequence[str] = ()) -> tuple[list[dict], bool]:
+    """The complete records of a results file, and whether a half-written tail was dropped.
+
+    Every record must be a JSON object holding the ``required`` keys."""
     if not path.exists():
         return [], False
     data = path.read_bytes()
@@ -151,9 +165,14 @@ def read_records(path: Path) -> tuple[list[dict], bool]:
     for number, line in enumerate(data[:end].splitlines(), 1):
         if line.strip():
             try:
-                records.append(json.loads(line))
-            except json.JSONDecodeError as err:
+                record = json.loads(line)
+            except (json.JSONDecodeError, UnicodeDecodeError) as err:
                 raise ValueError(f"{path}:{number} is not a JSON record ({err}); only the last line may be half-written") from None
+            missing = [k for k in required if not isinstance(record, dict) or k not in record]
+            if missing:
+                raise ValueError(f"{path}:{number} is not a bevenv results record (missing {missing}); "
+                                 "give this run another --out or remove the line")
+            records.append(record)
     return records, end < len(data)
 
 
@@ -166,12 +185,7 @@ def append_records(path: Path, records: list[dict]) -> None:
 
 
 def _rewrite(path: Path, records: list[dict]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w") as f:
-        f.write("".join(json.dumps(r) + "\n" for r in records))
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_text_atomic(path, "".join(json.dumps(r) + "\n" for r in records))
 
 
 def _episode_key(record: dict) -> tuple[str, int, str]:
@@ -198,14 +212,31 @@ def _check_settings(records: list[dict], max_steps: int, env_kwargs: dict, path:
             )
 
 
-def load_for_resume(path: Path, max_steps: int, env_kwargs: dict) -> list[dict]:
-    """Complete records already on disk; the file is rewritten (atomically) without the rest."""
-    records, torn = read_records(path)
-    kept = complete_records(records)
+def load_for_resume(path: Path, max_steps: int, env_kwargs: dict, producers: dict[str, dict] | None = None,
+                    overwrite: bool = False) -> list[dict]:
+    """Complete records already on disk from this run's producers (``producers``: label ->
+    fingerprint; another producer's records are refused, or dropped with ``overwrite``);
+    the file is rewritten (atomically) without the rest."""
+    records, torn = read_records(path, ("kind",) if _holds_closed_loop(path) else OPEN_LOOP_KEYS)
+    if any(r.get("kind") == "closed_loop" for r in records):
+        raise ValueError(f"{path} holds closed-loop records; give the open-loop run its own --out")
+    kept = refuse_or_drop_stale(complete_records(records), producers or {}, path, overwrite)
     _check_settings(kept, max_steps, env_kwargs, path)
     if torn or len(kept) != len(records):
         _rewrite(path, kept)
     return kept
+
+
+def _holds_closed_loop(path: Path) -> bool:
+    """Whether the file's first record is a closed-loop one (read with the keys of its kind)."""
+    if not path.exists():
+        return False
+    with path.open("rb") as f:
+        first = f.readline()
+    try:
+        return json.loads(first).get("kind") == "closed_loop"
+    except (ValueError, AttributeError):
+        return False
 
 
 # ---------------------------------------------------------------------- the run
@@ -275,34 +306,54 @@ def evaluate(
     env_kwargs: Mapping | None = None,
     perception: str | None = None,
     map_source: str | None = None,
+    overwrite: bool = False,
     progress: bool = True,
 ) -> EvalResult:
     """Run (or resume) an open-loop evaluation; write results.jsonl, summary.json and summary.csv.
 
     ``predictors`` are registry names or Predictor instances (with ``workers > 1`` each
-    worker gets a pickled copy). ``env_kwargs`` go to every BevEnv (e.g. ``image_size``).
-    ``perception`` (a map-model checkpoint) runs in front of the predictors, every step;
-    ``map_source`` ("perception", the default with one, or "gt") is the map they see, and
-    records name them ``<name>@<perception>``.
+    worker gets a pickled copy). ``env_kwargs`` go to every BevEnv (e.g. ``image_size``;
+    ``ego`` defaults to ``"autopilot"``, as on the command line). ``perception`` (a
+    map-model checkpoint) runs in front of the predictors, every step; ``map_source``
+    ("perception", the default with one, or "gt") is the map they see, and records name
+    them ``<name>@<perception>``. ``results.jsonl`` keeps every episode ever run into
+    ``out``; the summary files cover this call's scenarios, predictors and seeds only.
+    ``overwrite`` replaces records of another producer under the same name.
     """
     map_source = resolve_map_source(perception, map_source)
-    scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers)
-    resolved = {stack_label(name, perception, map_source): p for name, p in resolve_predictors(predictors).items()}
-    env_kwargs = json.loads(json.dumps(dict(env_kwargs or {})))  # as it reads back from the file
+    scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers, seed=seed)
+    specs = resolve_predictors(predictors)
+    module = check_stack(specs, perception, map_source)  # every file read and checked before any work
+    resolved = {stack_label(name, perception, map_source): p for name, p in specs.items()}
+    producers = {stack_label(name, perception, map_source): producer(component_fingerprint(name, p), module)
+                 for name, p in specs.items()}
+    env_kwargs = json.loads(json.dumps({"ego": DEFAULT_EGO, **dict(env_kwargs or {})}))  # as it reads back
     out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / RESULTS_FILE
-    records = load_for_resume(path, steps, env_kwargs)
-    done = {_episode_key(r) for r in records}
-    tasks = [replace(task, perception=None if perception is None else str(perception), map_source=map_source)
-             for task in plan_tasks(scenarios, list(resolved), episodes, seed, steps, env_kwargs, done)]
-    with tqdm(total=len(tasks), desc="eval", unit="episode", disable=not progress) as bar:
-        for new in _run_tasks(tasks, resolved, workers):
-            append_records(path, new)
-            records += new
-            bar.update()
-    seeds = range(seed, seed + episodes)
-    ours = [r for r in records if r["scenario"] in scenarios and r["predictor"] in resolved and r["seed"] in seeds]
-    summary = summarize(ours)
-    write_summary(summary, out_dir)
+    with OutputLock(out_dir):
+        records = load_for_resume(path, steps, env_kwargs, producers, overwrite)
+        done = {_episode_key(r) for r in records}
+        tasks = [replace(task, perception=None if perception is None else str(perception), map_source=map_source)
+                 for task in plan_tasks(scenarios, list(resolved), episodes, seed, steps, env_kwargs, done)]
+        with tqdm(total=len(tasks), desc="eval", unit="episode", disable=not progress) as bar:
+            for new in _run_tasks(tasks, resolved, workers):
+                new = [{**r, "producer": producers[r["predictor"]]} for r in new]
+                append_records(path, new)
+                records += new
+                bar.update()
+        seeds = range(seed, seed + episodes)
+        ours = [r for r in records if r["scenario"] in scenarios and r["predictor"] in resolved and r["seed"] in seeds]
+        summary = summarize(ours)
+        write_summary(summary, out_dir)
     return EvalResult(ours, summary, out_dir)
+
+
+def check_stack(predictors: Mapping[str, Predictor], perception, map_source: str):
+    """The perception module, loaded (so a bad checkpoint fails before any work), and every
+    predictor checked against the map it will get."""
+    module = load_perception(perception)
+    if map_source == "perception":
+        for name, predictor in predictors.items():
+            if predictor.requires & MAP_INPUTS:
+                check_map_classes(name, predictor, module)
+    return module

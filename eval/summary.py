@@ -9,8 +9,6 @@ values and drop out of the metric means; their timings still count.
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -19,6 +17,7 @@ from typing import Iterable
 import numpy as np
 from scipy import stats
 
+from ..atomic import write_csv_atomic, write_json_atomic
 from .forecasting import PROTOCOLS
 
 CI_METHOD = "95% Student-t interval over per-episode means (n-1 dof): mean +/- ci95"
@@ -108,9 +107,12 @@ def write_summary(rows: list[SummaryRow], out_dir: Path) -> tuple[Path, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path, csv_path = out_dir / "summary.json", out_dir / "summary.csv"
     payload = {"ci": CI_METHOD, "rows": [{k: _json_value(v) for k, v in asdict(r).items()} for r in rows]}
-    json_path.write_text(json.dumps(payload, indent=1) + "\n")
-    with csv_path.open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow([f.name for f in fields(SummaryRow)])
-        writer.writerows([getattr(r, f.name) for f in fields(SummaryRow)] for r in rows)
+    write_json_atomic(json_path, payload)
+    write_rows_csv(csv_path, SummaryRow, rows)
     return json_path, csv_path
+
+
+def write_rows_csv(path: Path, row_type: type, rows: list) -> Path:
+    """One CSV line per dataclass row, its fields as the header; written atomically."""
+    names = [f.name for f in fields(row_type)]
+    return write_csv_atomic(path, names, ([getattr(r, n) for n in names] for r in rows))

@@ -134,7 +134,7 @@ def test_perception_keeps_memory_and_drops_it_on_reset(tmp_path):
 
 
 def test_wrapper_runs_perception_every_step(tmp_path):
-    p = MapPerception(_checkpoint(tmp_path, "maptrv2"), score_threshold=0.0)
+    p = MapPerception(_checkpoint(tmp_path, "maptrv2-cl"), score_threshold=0.0)
     env = ForecastingWrapper(gym.make("bevenv/Highway-v0", ego="autopilot"), "lane_following", perception=p, map_source="perception")
     obs, info = env.reset(seed=1)
     for _ in range(2):

@@ -183,7 +183,7 @@ def small_eval(out: Path, **kwargs):
 
 def test_resume_runs_only_the_missing_episode(tmp_path, monkeypatch):
     full = small_eval(tmp_path / "full")
-    assert {f.name for f in (tmp_path / "full").iterdir()} == {"results.jsonl", "summary.json", "summary.csv"}
+    assert {f.name for f in (tmp_path / "full").iterdir()} == {"results.jsonl", "summary.json", "summary.csv", ".lock"}
     lines = (tmp_path / "full" / "results.jsonl").read_text().splitlines(keepends=True)
     assert len(lines) == 4  # 2 episodes x 1 predictor x 2 protocols
 

@@ -22,6 +22,7 @@ import torch
 
 from bevenv.types import CameraFrame, VectorMap
 
+from ..training import checkpoint_fingerprint
 from .backbone import images_to_tensor
 from .checkpoint import model_from_checkpoint
 from .data import resize_cameras
@@ -37,6 +38,7 @@ class MapPerception:
         self.model, self.cfg, self.checkpoint = model_from_checkpoint(checkpoint)
         self.name = self.cfg.name
         self.map_classes = tuple(self.cfg.classes)  # what the decoder can produce
+        self._source = checkpoint
         self.score_threshold = float(score_threshold)
         self.max_elements = max_elements
         self.last_timings: dict[str, float] = {"backbone": 0.0, "pv2bev": 0.0, "decode": 0.0}
@@ -44,6 +46,11 @@ class MapPerception:
         self._memory_pose: np.ndarray | None = None
         self._bev_np: np.ndarray | None = None
         self._bev_t: torch.Tensor | None = None
+
+    def fingerprint(self) -> dict:
+        """The checkpoint behind the features (for result fingerprints)."""
+        return {"score_threshold": self.score_threshold, "max_elements": self.max_elements,
+                **checkpoint_fingerprint(self._source, self.model)}
 
     @property
     def has_memory(self) -> bool:

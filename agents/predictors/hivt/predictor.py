@@ -20,6 +20,7 @@ import torch
 from bevenv.predictor import Predictor, PredictionInputs
 from bevenv.types import Forecast
 
+from ...training import checkpoint_fingerprint
 from .model import to_ego_frame
 from .scene import collate, scene_from_inputs
 from .train import model_from_checkpoint
@@ -41,6 +42,11 @@ class HivtPredictor(Predictor):
         self.model, self.cfg, self.checkpoint = model_from_checkpoint(checkpoint)
         self.requires = REQUIRES[self.cfg.setup]
         self.last_ms = 0.0
+        self._source = checkpoint
+
+    def fingerprint(self) -> dict:
+        """The checkpoint behind the forecasts (for result fingerprints)."""
+        return checkpoint_fingerprint(self._source, self.model)
 
     @torch.no_grad()
     def predict(self, inputs: PredictionInputs) -> Forecast:

@@ -1,0 +1,39 @@
+"""Files that are either wholly written or not there: write beside, fsync, rename.
+
+A reader never sees half a summary, even when the disk fills or the process is killed in
+the middle of a write: the old file stays until the new one is complete.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+from pathlib import Path
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with tmp.open("w", newline="") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def write_json_atomic(path: str | Path, obj, **dumps_kwargs) -> Path:
+    return write_text_atomic(path, json.dumps(obj, **{"indent": 1, **dumps_kwargs}) + "\n")
+
+
+def write_csv_atomic(path: str | Path, header: list[str], rows) -> Path:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(header)
+    writer.writerows(rows)
+    return write_text_atomic(path, buffer.getvalue())
