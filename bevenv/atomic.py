@@ -37,3 +37,17 @@ def write_csv_atomic(path: str | Path, header: list[str], rows) -> Path:
     writer.writerow(header)
     writer.writerows(rows)
     return write_text_atomic(path, buffer.getvalue())
+
+
+def check_writable(path: str | Path) -> Path:
+    """Make the folder of an output file and prove it takes a file, before any work is
+    done (so a long run never ends in a PermissionError); ValueError naming it otherwise."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probe = path.with_name(f".{path.name}.{os.getpid()}.probe")
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise ValueError(f"cannot write {path}: {err.strerror or err}") from None
+    return path

@@ -65,15 +65,14 @@ def _cmd_eval(args) -> int:
 
 
 def _cmd_bench_stack(args) -> int:
-    import json
-
+    from .atomic import check_writable, write_json_atomic
     from .eval.bench_stack import format_stack_bench, run_stack_bench, stack_figure
 
+    check_writable(args.out)
     rows = [run_stack_bench(c, args.data, scenes=args.scenes, warmup=args.warmup, threads=args.threads,
                             progress=not args.quiet) for c in args.map_checkpoints]
     print(format_stack_bench(rows))
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(rows, indent=1))
+    write_json_atomic(args.out, rows)
     print(f"rows: {args.out}; figure: {stack_figure(rows, args.figure)}")
     return 0
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import sys
 import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -335,6 +336,7 @@ def evaluate(
         done = {_episode_key(r) for r in records}
         tasks = [replace(task, perception=None if perception is None else str(perception), map_source=map_source)
                  for task in plan_tasks(scenarios, list(resolved), episodes, seed, steps, env_kwargs, done)]
+        report_reuse(path, len(scenarios) * episodes * len(resolved) - sum(len(t.predictors) for t in tasks))
         with tqdm(total=len(tasks), desc="eval", unit="episode", disable=not progress) as bar:
             for new in _run_tasks(tasks, resolved, workers):
                 new = [{**r, "producer": producers[r["predictor"]]} for r in new]
@@ -346,6 +348,12 @@ def evaluate(
         summary = summarize(ours)
         write_summary(summary, out_dir)
     return EvalResult(ours, summary, out_dir)
+
+
+def report_reuse(path: Path, episodes: int) -> None:
+    """Say on stderr when finished episodes are taken from the folder rather than run."""
+    if episodes:
+        print(f"{path}: reusing {episodes} finished episode(s) of the same producers", file=sys.stderr)
 
 
 def check_stack(predictors: Mapping[str, Predictor], perception, map_source: str):

@@ -12,6 +12,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from bevenv.atomic import check_writable, write_json_atomic
+
 from .config import CONFIG_NAMES
 
 
@@ -78,6 +80,8 @@ def _cmd_eval(args) -> int:
     from .evaluate import evaluate_map, format_metrics
 
     torch.set_num_threads(max(1, args.threads))
+    if args.out:
+        check_writable(args.out)
     model, cfg, ckpt = model_from_checkpoint(args.checkpoint)
     frames = MapFrames(args.data, progress=not args.quiet)
     metrics = evaluate_map(model, cfg, frames, score_threshold=args.score_threshold, max_frames=args.max_frames,
@@ -85,10 +89,9 @@ def _cmd_eval(args) -> int:
     print(f"{cfg.name}: {args.checkpoint} (step {ckpt.get('step', '?')}, {ckpt.get('train_seconds', 0) / 60:.1f} training minutes)")
     print(format_metrics(metrics, cfg.classes))
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         record = {"config": cfg.name, "checkpoint": str(args.checkpoint), "data": args.data, "step": ckpt.get("step"),
                   "train_minutes": ckpt.get("train_seconds", 0) / 60, "command": _command_line(), "metrics": metrics}
-        Path(args.out).write_text(json.dumps(record, indent=1, default=float))
+        write_json_atomic(args.out, record, default=float)
         print(f"metrics written to {args.out}")
     return 0
 
@@ -96,12 +99,13 @@ def _cmd_eval(args) -> int:
 def _cmd_bench(args) -> int:
     from .bench import format_bench, run_bench
 
+    if args.out:
+        check_writable(args.out)
     rows = run_bench(args.configs, paper=args.paper, warmup=args.warmup, iters=args.iters, threads=args.threads,
                      checkpoints=args.checkpoints)
     print(format_bench(rows))
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(rows, indent=1))
+        write_json_atomic(args.out, rows)
     return 0
 
 
