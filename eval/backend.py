@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import multiprocessing
 import os
+import re
 import sys
 import tempfile
 import traceback
@@ -273,11 +274,20 @@ class RayBackend:
             task = pending.pop(ready[0])
             try:
                 result = ray.get(ready[0])
-            except ray.exceptions.RayError as err:  # the worker died more than max_retries times
-                yield task, TaskFailure(job.describe(task), f"{type(err).__name__} after {self.max_retries} retries: "
-                                                            f"{str(err).splitlines()[0]}")
+            except ray.exceptions.RayError as err:  # the worker died (retried max_retries times) or could not run it
+                yield task, TaskFailure(job.describe(task), _ray_error_text(err, self.max_retries))
                 continue
             yield task, _outcome(job, task, result)
+
+
+def _ray_error_text(err: Exception, retries: int) -> str:
+    """What went wrong, in one line: the cause Ray wraps, without its colour codes."""
+    import ray
+
+    cause = getattr(err, "cause", None) or err
+    lines = [line for line in re.sub(r"\x1b\[[0-9;]*m", "", str(cause)).splitlines() if line.strip()]
+    died = isinstance(err, (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError))
+    return (f"its worker died {retries + 1} times: " if died else f"{type(cause).__name__}: ") + (lines[-1] if lines else "")
 
 
 Backend = LocalBackend | RayBackend

@@ -135,7 +135,7 @@ def test_a_worker_that_keeps_dying_is_a_reported_failure(ray_cluster):
     with backend_module.RayBackend(max_retries=1) as backend:
         done, failures = collect(backend, job, [7])
     assert done == [] and len(failures) == 1
-    assert isinstance(failures[0], TaskFailure) and str(failures[0]).startswith("episode 7: ") and "after 1 retries" in str(failures[0])
+    assert isinstance(failures[0], TaskFailure) and str(failures[0]).startswith("episode 7: ") and "its worker died 2 times" in str(failures[0])
 
 
 # ---------------------------------------------------------------------- the runs on Ray
