@@ -270,14 +270,17 @@ class RayBackend:
             max_retries=self.max_retries, retry_exceptions=False, name=job.fn.__name__)
         pending = {remote.remote(job.fn, task, box): task for task in tasks}
         while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
-            task = pending.pop(ready[0])
-            try:
-                result = ray.get(ready[0])
-            except ray.exceptions.RayError as err:  # the worker died (retried max_retries times) or could not run it
-                yield task, TaskFailure(job.describe(task), _ray_error_text(err, self.max_retries))
-                continue
-            yield task, _outcome(job, task, result)
+            ready, rest = ray.wait(list(pending), num_returns=1)
+            if rest:  # everything else already done too: one wait per batch, not per task
+                ready += ray.wait(rest, num_returns=len(rest), timeout=0)[0]
+            for ref in ready:
+                task = pending.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayError as err:  # the worker died (retried max_retries times) or could not run it
+                    yield task, TaskFailure(job.describe(task), _ray_error_text(err, self.max_retries))
+                    continue
+                yield task, _outcome(job, task, result)
 
 
 def _ray_error_text(err: Exception, retries: int) -> str:

@@ -1,8 +1,8 @@
 """Fault soak: Ray evaluations with a random busy worker SIGKILLed mid-run, checked record by record.
 
-Each run evaluates the same episodes on a local Ray of 2 CPUs while a killer thread, at a
-random moment, SIGKILLs one of this Ray session's workers that is running an episode (its
-process title is ``ray::<task function>``). The run's ``results.jsonl`` must then hold
+Each run evaluates the same episodes on a local Ray of 2 CPUs while a killer thread, after
+a random delay (10-80 % of half the local 1-worker run's time, so inside the run), SIGKILLs one of this Ray session's workers that is running an episode (its
+process title is ``ray::<task function>``), a random one when both are. The run's ``results.jsonl`` must then hold
 every (scenario, seed, predictor, protocol) exactly once, equal to a reference run on the
 local backend (timings aside). Run it with::
 
@@ -31,7 +31,7 @@ TASK_TITLE = f"ray::{_episode_in_worker.__name__}"
 
 @dataclass(frozen=True)
 class SoakRun:
-    killed: int | None  # pid of the worker killed, None when no episode was running at that moment
+    killed: int | None  # pid of the worker killed; None when the run ended before the kill was due
     records: int
     duplicated: int
     lost: int
@@ -65,13 +65,19 @@ def _raylet_pid() -> int:
     return ray.get(ray.remote(lambda: os.getppid()).options(num_cpus=0).remote())
 
 
-def _kill_one_later(raylet: int, delay: float, killed: list) -> None:
-    time.sleep(delay)
-    workers = busy_workers(raylet)
-    if workers:
-        pid = random.choice(workers)
-        os.kill(pid, signal.SIGKILL)
-        killed.append(pid)
+def _kill_one_later(raylet: int, delay: float, killed: list, run_over: threading.Event) -> None:
+    """After ``delay`` s, SIGKILL the first worker seen running an episode (a random one of
+    those running), unless the run ends first."""
+    if run_over.wait(delay):
+        return
+    while not run_over.is_set():
+        workers = busy_workers(raylet)
+        if workers:
+            pid = random.choice(workers)
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+            return
+        time.sleep(0.02)
 
 
 def _key(r: dict) -> tuple:
@@ -82,22 +88,27 @@ def _strip(r: dict) -> str:
     return json.dumps({k: v for k, v in r.items() if k != "timings_ms"}, sort_keys=True)
 
 
-def soak(runs: int, episodes: int = 6, steps: int = 60, seed: int = 0, max_delay_s: float = 8.0) -> list[SoakRun]:
+def soak(runs: int, episodes: int = 6, steps: int = 60, seed: int = 0) -> list[SoakRun]:
     import ray
 
     settings = dict(episodes=episodes, steps=steps, seed=seed, progress=False)
     scenarios, predictors = ["Roundabout"], ["constant_velocity"]
     with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
         reference = {_key(r): _strip(r) for r in evaluate(scenarios, predictors, out=Path(tmp) / "local", **settings).records}
+        half_run_s = (time.perf_counter() - start) / 2  # about a 2-worker run's length
         ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
         raylet = _raylet_pid()
         out = []
         for k in range(runs):
             killed: list[int] = []
-            killer = threading.Thread(target=_kill_one_later, args=(raylet, random.uniform(1.0, max_delay_s), killed))
+            run_over = threading.Event()
+            delay = random.uniform(0.1, 0.8) * half_run_s  # inside the run, whatever the machine's load
+            killer = threading.Thread(target=_kill_one_later, args=(raylet, delay, killed, run_over))
             killer.start()
             folder = Path(tmp) / f"ray{k}"
             evaluate(scenarios, predictors, out=folder, backend=RayBackend(), workers=2, **settings)
+            run_over.set()
             killer.join()
             records = [json.loads(line) for line in (folder / RESULTS_FILE).read_text().splitlines()]
             counts = Counter(_key(r) for r in records)
@@ -114,9 +125,8 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--steps", type=int, default=60)
-    parser.add_argument("--max-delay", type=float, default=8.0, help="kill at a uniform random moment in [1, this] s")
     args = parser.parse_args()
-    results = soak(args.runs, args.episodes, args.steps, max_delay_s=args.max_delay)
+    results = soak(args.runs, args.episodes, args.steps)
     hit = [r for r in results if r.killed is not None]
     print(f"{len(results)} runs, {len(hit)} with a worker killed mid-episode; "
           f"lost {sum(r.lost for r in results)}, duplicated {sum(r.duplicated for r in results)}, "
