@@ -187,6 +187,7 @@ def generate(out_dir: str | Path, spec: DatasetSpec, workers: int = 1, progress:
              backend: str | Backend = "local", ray_address: str | None = None) -> dict:
     """Write the dataset (or its missing shards) to ``out_dir``; returns the manifest.
     ``backend`` ("local" or "ray") rolls the episodes out; shards are written here only."""
+    executor = as_backend(backend, workers, ray_address)  # a bad choice is refused before any work
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest = _check_or_write_manifest(out_dir, spec)
@@ -195,8 +196,8 @@ def generate(out_dir: str | Path, spec: DatasetSpec, workers: int = 1, progress:
     todo = [(s["scenario"], s["seed"]) for s in manifest["shards"] if not (out_dir / s["file"]).exists()]
     job = Job(_shard_in_worker, {"spec": spec}, resources=SHARD_RESOURCES, describe=describe_shard)
     bar = Progress(len(manifest["shards"]), "generate", enabled=progress, initial=len(manifest["shards"]) - len(todo))
-    with as_backend(backend, workers, ray_address) as runs:
-        for (scenario, seed), data in bar.results(runs.run(job, todo)):
+    with executor:
+        for (scenario, seed), data in bar.results(executor.run(job, todo)):
             write_bytes_atomic(out_dir / shard_name(scenario, seed), data)
     bar.close()
     bar.raise_failures()

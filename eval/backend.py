@@ -227,11 +227,13 @@ class RayBackend:
     name = "ray"
 
     def __init__(self, address: str | None = None, workers: int = 1, max_retries: int = DEFAULT_RETRIES):
+        _import_ray()  # missing Ray is said before any work
         self.address, self.workers, self.max_retries = address, workers, max_retries
         self._started = False
 
     def __enter__(self) -> RayBackend:
-        ray = _import_ray()
+        import ray
+
         if ray.is_initialized():
             return self
         options = {"log_to_driver": False, "include_dashboard": False}

@@ -477,6 +477,7 @@ def evaluate_closed_loop(
     """
     map_source = resolve_map_source(perception, map_source)
     scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers, seed=seed)
+    executor = as_backend(backend, workers, ray_address)  # a bad choice is refused before any work
     is_none = lambda p: isinstance(p, str) and p == NO_PREDICTOR
     named = [p for p in predictors if not is_none(p)]
     resolved = resolve_predictors(named) if named else {}
@@ -517,8 +518,8 @@ def evaluate_closed_loop(
         job = Job(_episode_in_worker, {"predictors": resolved, "planners": plans}, checkpoint_files(perception),
                   EPISODE_RESOURCES, describe_closed_loop_episode)
         bar = Progress(total, "closed-loop", enabled=progress)
-        with as_backend(backend, workers, ray_address) as runs:
-            for _, new in bar.results(runs.run(job, ref_tasks)):
+        with executor:
+            for _, new in bar.results(executor.run(job, ref_tasks)):
                 new = {**new, "producer": producers[producer_label(new)]}
                 append_records(path, [new])
                 records.append(new)
@@ -535,7 +536,7 @@ def evaluate_closed_loop(
                             bar.skip(describe_closed_loop_episode(task(s, i, *c)), "not run: this seed's reference episode failed")
                         else:
                             tasks.append(task(s, i, *c, ref=ref["metrics"]["progress_m"]))
-            for _, new in bar.results(runs.run(job, tasks)):
+            for _, new in bar.results(executor.run(job, tasks)):
                 new = {**new, "producer": producers[producer_label(new)]}
                 append_records(path, [new])
                 records.append(new)

@@ -1,7 +1,7 @@
 """Fault soak: Ray evaluations with a random busy worker SIGKILLed mid-run, checked record by record.
 
 Each run evaluates the same episodes on a local Ray of 2 CPUs while a killer thread, after
-a random delay (10-80 % of half the local 1-worker run's time, so inside the run), SIGKILLs one of this Ray session's workers that is running an episode (its
+a random delay (5-50 % of half the local 1-worker run's time, so inside the run), SIGKILLs one of this Ray session's workers that is running an episode (its
 process title is ``ray::<task function>``), a random one when both are. The run's ``results.jsonl`` must then hold
 every (scenario, seed, predictor, protocol) exactly once, equal to a reference run on the
 local backend (timings aside). Run it with::
@@ -35,7 +35,7 @@ class SoakRun:
     records: int
     duplicated: int
     lost: int
-    differing: int  # records present but not equal to the reference's
+    differing: int  # records not equal to the reference's (or not in it)
 
 
 def _cmdline(pid: int) -> str:
@@ -89,6 +89,7 @@ def _strip(r: dict) -> str:
 
 
 def soak(runs: int, episodes: int = 6, steps: int = 60, seed: int = 0) -> list[SoakRun]:
+    """Evaluations on Ray until ``runs`` of them had a worker killed mid-episode."""
     import ray
 
     settings = dict(episodes=episodes, steps=steps, seed=seed, progress=False)
@@ -100,10 +101,12 @@ def soak(runs: int, episodes: int = 6, steps: int = 60, seed: int = 0) -> list[S
         ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
         raylet = _raylet_pid()
         out = []
-        for k in range(runs):
+        for k in range(2 * runs):  # until ``runs`` runs had a worker killed (a run can end before its kill is due)
+            if sum(r.killed is not None for r in out) == runs:
+                break
             killed: list[int] = []
             run_over = threading.Event()
-            delay = random.uniform(0.1, 0.8) * half_run_s  # inside the run, whatever the machine's load
+            delay = random.uniform(0.05, 0.5) * half_run_s  # inside the run, whatever the machine's load
             killer = threading.Thread(target=_kill_one_later, args=(raylet, delay, killed, run_over))
             killer.start()
             folder = Path(tmp) / f"ray{k}"
@@ -114,15 +117,15 @@ def soak(runs: int, episodes: int = 6, steps: int = 60, seed: int = 0) -> list[S
             counts = Counter(_key(r) for r in records)
             out.append(SoakRun(killed[0] if killed else None, len(records), sum(c - 1 for c in counts.values() if c > 1),
                                len(set(reference) - set(counts)),
-                               sum(1 for r in records if _key(r) in reference and _strip(r) != reference[_key(r)])))
-            print(f"run {k + 1}/{runs}: {out[-1]}", flush=True)
+                               sum(1 for r in records if _strip(r) != reference.get(_key(r)))))
+            print(f"run {k + 1}: {out[-1]}", flush=True)
         ray.shutdown()
     return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--runs", type=int, default=20, help="runs with a worker killed (runs whose kill came too late are extra)")
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--steps", type=int, default=60)
     args = parser.parse_args()

@@ -208,6 +208,7 @@ def build(plan: TablePlan, progress: bool = True, train: bool = True, workers: i
     One task per training run on ``backend``; the worker trains in the run's folder (on a
     cluster: a filesystem every node mounts, as for the datasets), resuming its checkpoint
     after a crash, and this process claims each run and writes its ``scores.json``."""
+    executor = as_backend(backend, workers, ray_address)  # a bad choice is refused before any work
     runs = [(None, "gt-map", 0)] if "gt-map" in plan.setups else []  # needs no map model: one run
     runs += [(c, setup, s) for c in plan.configs for setup in plan.setups if setup != "gt-map"
              for s in plan.seeds_for(c)]
@@ -223,7 +224,7 @@ def build(plan: TablePlan, progress: bool = True, train: bool = True, workers: i
         job = Job(_run_in_worker, {"plan": plan, "progress": progress and in_process},
                   resources=replace(RUN_RESOURCES, cpus=plan.threads), describe=describe_run)
         bar = Progress(len(runs), "paper-table", "run", progress, initial=len(runs) - len(mine))
-        with as_backend(backend, workers, ray_address) as executor:
+        with executor:
             for run, record in bar.results(executor.run(job, mine)):
                 _write_json(scores_of(run), record)
                 records[run] = record

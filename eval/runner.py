@@ -321,6 +321,7 @@ def evaluate(
     """
     map_source = resolve_map_source(perception, map_source)
     scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers, seed=seed)
+    executor = as_backend(backend, workers, ray_address)  # a bad choice is refused before any work
     specs = resolve_predictors(predictors)
     module = check_stack(specs, perception, map_source)  # every file read and checked before any work
     resolved = {stack_label(name, perception, map_source): p for name, p in specs.items()}
@@ -338,8 +339,8 @@ def evaluate(
         job = Job(_episode_in_worker, {"predictors": resolved}, checkpoint_files(perception), EPISODE_RESOURCES,
                   describe_episode)
         bar = Progress(len(tasks), "eval", enabled=progress)
-        with as_backend(backend, workers, ray_address) as runs:
-            for _, new in bar.results(runs.run(job, tasks)):
+        with executor:
+            for _, new in bar.results(executor.run(job, tasks)):
                 new = [{**r, "producer": producers[r["predictor"]]} for r in new]
                 append_records(path, new)
                 records += new

@@ -19,6 +19,7 @@ import torch
 
 import backend_tasks
 from backend_tasks import always_die, die_once, square, where_am_i
+from bevenv import cli
 from bevenv.agents.perception.checkpoint import FORMAT as MAP_FORMAT
 from bevenv.agents.perception.checkpoint import save_atomic
 from bevenv.agents.perception.features import FeatureSpec, cache_features
@@ -65,6 +66,19 @@ def test_bad_backend_options_say_what_is_accepted():
         make_backend("local", workers=0)
     with pytest.raises(ValueError, match="--ray-address needs --backend ray"):
         make_backend("local", address="auto")
+
+
+def test_ray_missing_is_a_clear_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed
+    with pytest.raises(ValueError, match=r"--backend ray needs Ray: pip install 'bevenv\[ray\]'"):
+        make_backend("ray")
+
+
+def test_command_line_refuses_a_ray_address_without_ray(tmp_path, capsys):
+    argv = ["eval", "--scenarios", "Roundabout", "--predictors", "constant_velocity", "--episodes", "1", "--steps", "3",
+            "--out", str(tmp_path), "--ray-address", "auto", "--quiet", "--no-figures"]
+    assert cli.main(argv) == 2
+    assert "--ray-address needs --backend ray" in capsys.readouterr().err
 
 
 def test_local_file_is_the_path_itself_off_ray(tmp_path):
@@ -264,3 +278,13 @@ def test_generate_cache_features_and_paper_table_match_the_local_backend(ray_clu
         scores[name] = {key: [r["scores"] for r in records] for key, records in results.items()}
     assert list(scores["ray"]) == [("maptr", "baseline"), ("maptr", "unc")]  # the plan's order
     assert scores["ray"] == scores["local"]
+
+
+@needs_ray
+def test_the_command_line_runs_eval_and_generate_on_ray(ray_cluster, tmp_path, capsys):
+    assert cli.main(["eval", "--backend", "ray", "--scenarios", "Roundabout", "--predictors", "constant_velocity",
+                     "--episodes", "2", "--steps", "3", "--out", str(tmp_path / "eval"), "--quiet", "--no-figures"]) == 0
+    assert len(results_file(tmp_path / "eval")) == 4
+    assert cli.main(["generate", "--backend", "ray", "--scenarios", "Roundabout", "--episodes", "2", "--steps", "3",
+                     "--image-size", "64x32", "--out", str(tmp_path / "data"), "--quiet"]) == 0
+    assert len(list((tmp_path / "data").glob("*.npz"))) == 2

@@ -145,6 +145,7 @@ def cache_features(data_root: str | Path, out_dir: str | Path, spec: FeatureSpec
     """Write ``out_dir/<shard>.npz`` for every shard of ``data_root``; skip the ones done.
     One task per shard on ``backend`` (each worker reads the dataset at ``data_root``, so on
     a cluster that path must be on a shared filesystem); shards are written here only."""
+    executor = as_backend(backend, workers, ray_address)  # a bad choice is refused before any work
     frames = FrameDataset(data_root, cache_shards=1)
     perception = _perception(spec, threads)
     out_dir = Path(out_dir)
@@ -157,8 +158,8 @@ def cache_features(data_root: str | Path, out_dir: str | Path, spec: FeatureSpec
     job = Job(_shard_in_worker, {"spec": spec, "data": str(Path(data_root).resolve()), "threads": threads},
               (spec.checkpoint,), replace(FEATURE_RESOURCES, cpus=threads), describe=lambda name: f"shard {name}")
     bar = Progress(len(todo), f"features {perception.name}", enabled=progress)
-    with as_backend(backend, workers, ray_address) as runs:
-        for name, data in bar.results(runs.run(job, todo)):
+    with executor:
+        for name, data in bar.results(executor.run(job, todo)):
             write_bytes_atomic(out_dir / name, data)
     bar.close()
     bar.raise_failures()
