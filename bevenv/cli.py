@@ -6,13 +6,14 @@ import argparse
 import sys
 from pathlib import Path
 
+from .argtypes import comma_list, image_size, seed, seed_list
 from .scenarios import SCENARIOS
 
 
 def _scenario_list(text: str) -> list[str]:
     from .scenarios import get_scenario
 
-    return [get_scenario(name.strip()).name for name in text.split(",") if name.strip()]
+    return [get_scenario(name).name for name in comma_list(text)]
 
 
 def _cmd_bench(args) -> int:
@@ -30,10 +31,6 @@ def _cmd_rollout(args) -> int:
     print(format_rollout(summary))
     print(f"figures written to {args.out}/")
     return 0
-
-
-def _names(text: str) -> list[str]:
-    return [name.strip() for name in text.split(",") if name.strip()]
 
 
 def _cmd_eval(args) -> int:
@@ -91,14 +88,6 @@ def _cmd_paper_table(args) -> int:
     return 0
 
 
-def _image_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"image size must look like 160x96 (width x height), got {text!r}") from None
-    return w, h
-
-
 def _cmd_generate(args) -> int:
     from .dataset import DatasetSpec, generate
 
@@ -110,13 +99,6 @@ def _cmd_generate(args) -> int:
     manifest = generate(args.out, spec, workers=args.workers, progress=not args.quiet)
     print(f"{len(manifest['shards'])} episodes in {args.out}/ (manifest.json lists them)")
     return 0
-
-
-def _seed_list(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seeds must be comma-separated integers, got {text!r}") from None
 
 
 def _cmd_gallery(args) -> int:
@@ -144,19 +126,19 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="ms per step: raw highway-env vs bevenv at two image sizes")
     bench.add_argument("--scenarios", type=_scenario_list, default=None, help=f"comma-separated, default all: {all_scenarios}")
     bench.add_argument("--steps", type=int, default=200)
-    bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--seed", type=seed, default=0)
     bench.set_defaults(func=_cmd_bench)
 
     rollout = sub.add_parser("rollout", help="short closed-loop rollouts: episode stats, stage timings, mosaic figures")
     rollout.add_argument("--scenarios", type=_scenario_list, default=None, help=f"comma-separated, default all: {all_scenarios}")
     rollout.add_argument("--episodes", type=int, default=1)
     rollout.add_argument("--steps", type=int, default=100, help="step limit per episode")
-    rollout.add_argument("--seed", type=int, default=0)
+    rollout.add_argument("--seed", type=seed, default=0)
     rollout.add_argument("--out", default="runs/rollout")
     rollout.set_defaults(func=_cmd_rollout)
 
     gallery = sub.add_parser("gallery", help="draw generated Town maps as one contact sheet (PNG)")
-    gallery.add_argument("--seeds", type=_seed_list, default=None, help="comma-separated map seeds (default: the first --count of --split)")
+    gallery.add_argument("--seeds", type=seed_list, default=None, help="comma-separated map seeds (default: the first --count of --split)")
     gallery.add_argument("--split", choices=["train", "val", "test"], default="train")
     gallery.add_argument("--count", type=int, default=12)
     gallery.add_argument("--tile-px", type=int, default=256)
@@ -168,10 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--scenarios", type=_scenario_list, default=list(SCENARIOS), help=f"comma-separated, default all: {all_scenarios}")
     gen.add_argument("--episodes", type=int, default=10, help="per scenario")
     gen.add_argument("--split", choices=["train", "val", "test"], default="train")
-    gen.add_argument("--seed", type=int, default=0, help="first episode seed within the split's range")
+    gen.add_argument("--seed", type=seed, default=0, help="first episode seed within the split's range")
     gen.add_argument("--steps", type=int, default=200, help="step limit per episode")
     gen.add_argument("--stride", type=int, default=1, help="keep every n-th step as a frame")
-    gen.add_argument("--image-size", type=_image_size, default=(160, 96), help="WIDTHxHEIGHT")
+    gen.add_argument("--image-size", type=image_size, default=(160, 96), help="WIDTHxHEIGHT")
     gen.add_argument("--depth", action="store_true", help="store per-pixel depth too")
     gen.add_argument("--ego", choices=["autopilot", "agent"], default="autopilot")
     gen.add_argument("--workers", type=int, default=1)
@@ -180,10 +162,10 @@ def build_parser() -> argparse.ArgumentParser:
     gen.set_defaults(func=_cmd_generate)
 
     ev = sub.add_parser("eval", help="open-loop forecasting metrics over rollouts; resumes an interrupted run")
-    ev.add_argument("--scenarios", type=_names, default=list(SCENARIOS), help=f"comma-separated, default all: {all_scenarios}")
-    ev.add_argument("--predictors", type=_names, required=True, help="comma-separated registry names")
+    ev.add_argument("--scenarios", type=comma_list, default=list(SCENARIOS), help=f"comma-separated, default all: {all_scenarios}")
+    ev.add_argument("--predictors", type=comma_list, required=True, help="comma-separated registry names")
     ev.add_argument("--episodes", type=int, default=5, help="per scenario; episode i uses seed + i")
-    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--seed", type=seed, default=0)
     ev.add_argument("--steps", type=int, default=200, help="step limit per episode")
     ev.add_argument("--workers", type=int, default=1, help="processes running whole episodes")
     ev.add_argument("--out", default="runs/eval", help="results.jsonl, summary.json, summary.csv go here")
@@ -209,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_predictor_commands(sub)  # train-predictor
 
     stack = sub.add_parser("bench-stack", help="the runtime claim: decode path vs direct (BEV) path, per stage, batch 1")
-    stack.add_argument("--map-checkpoints", type=_names, default=["checkpoints/maptr.pt"], help="comma-separated map models")
+    stack.add_argument("--map-checkpoints", type=comma_list, default=["checkpoints/maptr.pt"], help="comma-separated map models")
     stack.add_argument("--data", default="data/pred_test", help="a `bevenv generate --stride 1` dataset: the scenes")
     stack.add_argument("--scenes", type=int, default=100)
     stack.add_argument("--warmup", type=int, default=10)
@@ -222,10 +204,10 @@ def build_parser() -> argparse.ArgumentParser:
     table = sub.add_parser("paper-table", help="the paper's table: train and score every map model x map setup (resumable)")
     table.add_argument("--train", default="data/pred_train", help="prediction training split (with features/<config>/)")
     table.add_argument("--test", default="data/pred_test", help="held-out split (with features/<config>/)")
-    table.add_argument("--configs", type=_names, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"])
-    table.add_argument("--setups", type=_names, default=["gt-map", "baseline", "unc", "bev"])
+    table.add_argument("--configs", type=comma_list, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"])
+    table.add_argument("--setups", type=comma_list, default=["gt-map", "baseline", "unc", "bev"])
     table.add_argument("--seeds", type=int, default=3, help="training seeds for the --headline configs' rows")
-    table.add_argument("--headline", type=_names, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"],
+    table.add_argument("--headline", type=comma_list, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"],
                        help="configs whose rows get --seeds seeds (the others get one)")
     table.add_argument("--steps", type=int, default=1000, help="training steps (batch 16) per run: equal for every row")
     table.add_argument("--max-minutes", type=float, default=10.0, help="CPU minutes per training run at most")

@@ -34,6 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..agents.planners import ActionSpec, LatencyBuffer, Planner, RouteProvider, make_planner, parse_latency
+from ..argtypes import comma_list
 from ..env import BevEnv
 from ..predictor import Predictor
 from ..types import Forecast
@@ -552,18 +553,14 @@ def evaluate_closed_loop(
 
 
 # ---------------------------------------------------------------------- command line
-def _names(text: str) -> list[str]:
-    return [name.strip() for name in text.split(",") if name.strip()]
-
-
 def add_closed_loop_arguments(parser: argparse.ArgumentParser) -> None:
     """The closed-loop options of ``bevenv eval`` (used with ``--closed-loop``)."""
     group = parser.add_argument_group("closed loop (with --closed-loop)")
     group.add_argument("--closed-loop", action="store_true",
                        help="drive the ego with a planner on the forecasts and score nuPlan-style driving metrics")
-    group.add_argument("--planners", type=_names, default=["forecast"],
+    group.add_argument("--planners", type=comma_list, default=["forecast"],
                        help="comma-separated planner names (the privileged 'reference' always runs too)")
-    group.add_argument("--latency", type=_names, default=None,
+    group.add_argument("--latency", type=comma_list, default=None,
                        help="comma-separated latency modes: none, measured, or milliseconds (e.g. none,300)")
     group.add_argument("--latency-ms", type=float, default=None,
                        help="shorthand for --latency none,<ms>: every stack with and without this fixed latency")

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from ..agents.planners import LatencyBuffer, make_planner, parse_latency
+from ..argtypes import seed as seed_arg
 from ..env import BevEnv
 from ..observation import agent_history, vector_map
 from ..predictor import make_predictor
@@ -126,7 +127,7 @@ def add_video_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="Roundabout", help="a scenario name, e.g. Highway, Roundabout, Intersection")
     parser.add_argument("--predictor", default="lane_following", help="a registry name, or 'none'")
     parser.add_argument("--planner", default="forecast", help="a planner name (forecast, reference)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_arg, default=0)
     parser.add_argument("--steps", type=int, default=150, help="step limit (10 per second)")
     parser.add_argument("--latency", default="none", help="none, measured, or milliseconds (e.g. 300)")
     parser.add_argument("--fps", type=int, default=10)

@@ -135,7 +135,6 @@ EVAL = ["eval", "--scenarios", "Roundabout", "--episodes", "1", "--steps", "4", 
 
 def test_cli_errors_are_one_line_and_name_the_file(tmp_path, capsys):
     out = str(tmp_path / "out")
-    assert "seed" in one_line_error(capsys, [*EVAL, "--predictors", "constant_velocity", "--seed", "-1", "--out", out])
     err = one_line_error(capsys, [*EVAL, "--predictors", "constant_velocity", "--perception", "missing.pt", "--out", out])
     assert "missing.pt" in err and not Path(out).exists()  # checked before any work
     blocker = tmp_path / "a_file"
@@ -146,9 +145,22 @@ def test_cli_errors_are_one_line_and_name_the_file(tmp_path, capsys):
     assert "centerline" in err and "maptr" in err
 
 
+@pytest.mark.parametrize("command", [[*EVAL, "--predictors", "constant_velocity"], ["generate", "--out", "x"], ["train-map", "--config", "maptr", "--data", "d", "--out", "o"],
+                                     ["train-predictor", "--setup", "bev", "--data", "d", "--out", "o"], ["video"]])
+def test_negative_seeds_are_refused_by_every_command(command, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main([*command, "--seed", "-1"])
+    assert exit_.value.code == 2 and "a seed must be a non-negative integer" in capsys.readouterr().err
+
+
 def test_debug_shows_the_traceback(tmp_path):
-    with pytest.raises(ValueError, match="seed"):
-        cli.main([*EVAL, "--predictors", "constant_velocity", "--seed", "-1", "--out", str(tmp_path), "--debug"])
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        cli.main([*EVAL, "--predictors", "constant_velocity", "--perception", "missing.pt", "--out", str(tmp_path), "--debug"])
+
+
+def test_the_api_refuses_a_negative_seed(tmp_path, still):
+    with pytest.raises(ValueError, match="seed must be a non-negative integer"):
+        small(tmp_path, seed=-1)
 
 
 def test_a_broken_entry_point_is_skipped_with_a_warning(tmp_path, monkeypatch, capsys):

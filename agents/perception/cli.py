@@ -12,17 +12,15 @@ import shlex
 import sys
 from pathlib import Path
 
+from bevenv.argtypes import comma_list
+from bevenv.argtypes import seed as seed_arg
 from bevenv.atomic import check_writable, write_json_atomic
 
 from .config import CONFIG_NAMES
 
 
-def _paths(text: str) -> list[str]:
-    return [p.strip() for p in text.split(",") if p.strip()]
-
-
 def _names(text: str) -> list[str]:
-    names = [n.strip() for n in text.split(",") if n.strip()]
+    names = comma_list(text)
     bad = [n for n in names if n not in CONFIG_NAMES]
     if bad:
         raise argparse.ArgumentTypeError(f"unknown config(s) {bad}; accepted: {list(CONFIG_NAMES)}")
@@ -139,8 +137,8 @@ def add_commands(sub) -> None:
     tr.add_argument("--config", choices=CONFIG_NAMES, required=True)
     tr.add_argument("--paper", action="store_true", help="the paper's sizes (200x100 / 100x50 BEV, 256 channels, 6 layers)")
     tr.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field (repeatable)")
-    tr.add_argument("--data", type=_paths, required=True, help="dataset folder(s) from `bevenv generate`, comma-separated")
-    tr.add_argument("--val", type=_paths, default=None, help="held-out dataset folder(s): evaluated at the end")
+    tr.add_argument("--data", type=comma_list, required=True, help="dataset folder(s) from `bevenv generate`, comma-separated")
+    tr.add_argument("--val", type=comma_list, default=None, help="held-out dataset folder(s): evaluated at the end")
     tr.add_argument("--val-frames", type=int, default=300)
     tr.add_argument("--out", required=True, help="run folder: checkpoint.pt, log.csv, config.json, summary.json")
     tr.add_argument("--steps", type=int, default=4000)
@@ -150,7 +148,7 @@ def add_commands(sub) -> None:
     tr.add_argument("--warmup", type=int, default=200)
     tr.add_argument("--clip-len", type=int, default=2, help="frames per clip for temporal configs")
     tr.add_argument("--ped-repeat", type=int, default=1, help="show frames with a ped crossing this many times per epoch")
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--seed", type=seed_arg, default=0)
     tr.add_argument("--threads", type=int, default=2)
     tr.add_argument("--ckpt-every", type=int, default=200)
     tr.add_argument("--log-every", type=int, default=10)
@@ -167,7 +165,7 @@ def add_commands(sub) -> None:
 
     ev = sub.add_parser("eval-map", help="Chamfer AP / mAP of a map-model checkpoint on held-out episodes")
     ev.add_argument("--checkpoint", required=True)
-    ev.add_argument("--data", type=_paths, required=True)
+    ev.add_argument("--data", type=comma_list, required=True)
     ev.add_argument("--max-frames", type=int, default=None)
     ev.add_argument("--score-threshold", type=float, default=0.0)
     ev.add_argument("--threads", type=int, default=2)
@@ -178,7 +176,7 @@ def add_commands(sub) -> None:
     be = sub.add_parser("bench-map", help="per-stage CPU latency (backbone, PV2BEV, decoder) at batch 1 for each config")
     be.add_argument("--configs", type=_names, default=list(CONFIG_NAMES), help=f"comma-separated, default all: {names}")
     be.add_argument("--paper", action="store_true", help="paper sizes instead of the CPU defaults")
-    be.add_argument("--checkpoints", type=_paths, default=None, help="time these checkpoints instead of fresh models")
+    be.add_argument("--checkpoints", type=comma_list, default=None, help="time these checkpoints instead of fresh models")
     be.add_argument("--warmup", type=int, default=5)
     be.add_argument("--iters", type=int, default=20)
     be.add_argument("--threads", type=int, default=2)
@@ -187,7 +185,7 @@ def add_commands(sub) -> None:
 
     fe = sub.add_parser("cache-features", help="run a map model over a prediction dataset and save its BEV and decoded map per sampled frame")
     fe.add_argument("--checkpoint", required=True)
-    fe.add_argument("--data", type=_paths, required=True, help="dataset folder(s) from `bevenv generate --stride 1`")
+    fe.add_argument("--data", type=comma_list, required=True, help="dataset folder(s) from `bevenv generate --stride 1`")
     fe.add_argument("--out", default=None, help="default: DATA/features/<checkpoint name> (one --data only)")
     fe.add_argument("--sample-stride", type=int, default=2, help="keep every n-th frame with full history and future")
     fe.add_argument("--score-threshold", type=float, default=0.3)
@@ -197,11 +195,11 @@ def add_commands(sub) -> None:
     fe.set_defaults(func=_cmd_features)
 
     fi = sub.add_parser("bev-figure", help="the paper's BEV picture: PCA of the BEV features, GT map drawn over")
-    fi.add_argument("--checkpoints", type=_paths, required=True, help="one panel per checkpoint")
-    fi.add_argument("--data", type=_paths, default=None, help="take the frame from this dataset (else roll out the env)")
+    fi.add_argument("--checkpoints", type=comma_list, required=True, help="one panel per checkpoint")
+    fi.add_argument("--data", type=comma_list, default=None, help="take the frame from this dataset (else roll out the env)")
     fi.add_argument("--frame", type=int, default=0, help="frame index in --data")
     fi.add_argument("--scenario", default="Intersection", help="without --data: the scenario to roll out")
-    fi.add_argument("--seed", type=int, default=0)
+    fi.add_argument("--seed", type=seed_arg, default=0)
     fi.add_argument("--steps", type=int, default=20, help="without --data: env steps before the picture (temporal memory warms up)")
     fi.add_argument("--no-predictions", action="store_true", help="draw only the GT map")
     fi.add_argument("--out", default="docs/figures/bev_pca.png")

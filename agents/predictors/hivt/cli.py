@@ -7,6 +7,9 @@ import shlex
 import sys
 from pathlib import Path
 
+from bevenv.argtypes import comma_list
+from bevenv.argtypes import seed as seed_arg
+
 from .config import SETUPS
 
 
@@ -45,10 +48,6 @@ def _ints(text: str) -> list[int]:
     return [int(v) for v in text.split(",") if v.strip()]
 
 
-def _paths(text: str) -> list[str]:
-    return [v.strip() for v in text.split(",") if v.strip()]
-
-
 def add_commands(sub) -> None:
     tr = sub.add_parser("train-predictor", help="train the HiVT-style predictor for one map setup on a prediction dataset")
     tr.add_argument("--setup", choices=SETUPS, required=True)
@@ -61,7 +60,7 @@ def add_commands(sub) -> None:
     tr.add_argument("--weight-decay", type=float, default=1e-4)
     tr.add_argument("--embed-dim", type=int, default=64)
     tr.add_argument("--patch", type=int, nargs=2, default=(6, 3), metavar=("ROWS", "COLS"), help="bev setup: BEV cells per patch")
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--seed", type=seed_arg, default=0)
     tr.add_argument("--threads", type=int, default=1)
     tr.add_argument("--max-minutes", type=float, default=None)
     tr.add_argument("--export", default=None, help="also write a small weights-only (fp16) checkpoint here")
@@ -69,7 +68,7 @@ def add_commands(sub) -> None:
     tr.set_defaults(func=_cmd_train)
 
     fi = sub.add_parser("prediction-figure", help="the paper's prediction picture: BEV PCA, map, history, GT future, 6 modes")
-    fi.add_argument("--checkpoints", type=_paths, required=True, help="hivt checkpoints, one panel each")
+    fi.add_argument("--checkpoints", type=comma_list, required=True, help="hivt checkpoints, one panel each")
     fi.add_argument("--data", default="data/pred_test")
     fi.add_argument("--features", default="data/pred_test/features/maptr", help="the BEV background (and decoded maps)")
     fi.add_argument("--scenes", type=_ints, default=[0, 120, 300], help="indices among the scenes with scored agents")
