@@ -8,14 +8,19 @@ the spec, package versions, seeds and split before any shard is written, and a r
 different spec into the same folder is refused rather than mixed in. Memory stays bounded by
 one episode per worker.
 
+The manifest (rewritten atomically as each shard lands) records every shard's sha256 and
+size; every reader checks them before parsing a shard, and a run started again regenerates
+any shard that fails (truncated, empty, altered). A shard with no hash recorded (a
+manifest from before hashes were, or a run stopped between a shard's rename and the
+manifest's update) is checked by reading every member in full (ZIP's CRC-32), and the next
+``generate`` into the folder records its hash.
+
 Splits are disjoint by construction: each split draws its episode seeds from its own range.
 """
 
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
-import os
 import warnings
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
@@ -28,6 +33,7 @@ from tqdm import tqdm
 
 from . import frames
 from .env import BevEnv, idle_action
+from .integrity import BadFileError, Shard, file_record, npz_bytes, read_json, write_bytes_atomic, write_json_atomic
 from .scenarios import get_scenario
 from .types import FUTURE_STEPS, HISTORY_STEPS
 from .world import WorldState
@@ -128,13 +134,11 @@ def rollout_shard(spec: DatasetSpec, scenario: str, seed: int) -> dict[str, np.n
     return out
 
 
-def write_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+def write_atomic(path: Path, arrays: dict[str, np.ndarray]) -> dict:
+    """Write a shard atomically; returns its record (sha256 and size) for the manifest."""
+    blob = npz_bytes(arrays)
+    write_bytes_atomic(path, blob)
+    return file_record(blob)
 
 
 # ---------------------------------------------------------------------- the whole set
@@ -152,22 +156,37 @@ def _manifest(spec: DatasetSpec) -> dict:
 
 def _check_or_write_manifest(out_dir: Path, spec: DatasetSpec) -> dict:
     manifest = _manifest(spec)
-    path = out_dir / MANIFEST
-    if path.exists():
-        existing = json.loads(path.read_text())
-        if existing["spec"] != manifest["spec"] or existing["format"] != FORMAT_VERSION:
+    if (out_dir / MANIFEST).exists():
+        existing = read_manifest(out_dir)
+        if existing["spec"] != manifest["spec"]:
             raise ValueError(f"{out_dir} holds a dataset with another spec ({existing['spec']}); use another folder")
         return existing
-    tmp = path.with_name(MANIFEST + ".tmp")
-    tmp.write_text(json.dumps(manifest, indent=1))
-    os.replace(tmp, path)
+    write_json_atomic(out_dir / MANIFEST, manifest)
     return manifest
 
 
-def _generate_one(job: tuple[DatasetSpec, str, int, str]) -> str:
+def _generate_one(job: tuple[DatasetSpec, str, int, str]) -> tuple[str, dict]:
     spec, scenario, seed, path = job
-    write_atomic(Path(path), rollout_shard(spec, scenario, seed))
-    return path
+    return Path(path).name, write_atomic(Path(path), rollout_shard(spec, scenario, seed))
+
+
+def _record(entry: dict) -> dict | None:
+    return {"sha256": entry["sha256"], "bytes": entry["bytes"]} if "sha256" in entry else None
+
+
+def _keep_whole_shards(out_dir: Path, manifest: dict) -> list[dict]:
+    """Check the shards on disk, record the hash of those that had none; returns the
+    manifest entries still to (re)generate, bad shards removed."""
+    todo = []
+    for entry in manifest["shards"]:
+        record = Shard(out_dir / entry["file"], _record(entry)).verify_or_remove()
+        if record is None:
+            entry.pop("sha256", None)
+            entry.pop("bytes", None)
+            todo.append(entry)
+        else:
+            entry.update(record)
+    return todo
 
 
 def generate(out_dir: str | Path, spec: DatasetSpec, workers: int = 1, progress: bool = True) -> dict:
@@ -177,18 +196,52 @@ def generate(out_dir: str | Path, spec: DatasetSpec, workers: int = 1, progress:
     manifest = _check_or_write_manifest(out_dir, spec)
     for stale in out_dir.glob("*.tmp"):  # a shard cut off mid-write
         stale.unlink()
-    jobs = [(spec, s["scenario"], s["seed"], str(out_dir / s["file"])) for s in manifest["shards"] if not (out_dir / s["file"]).exists()]
+    todo = _keep_whole_shards(out_dir, manifest)
+    write_json_atomic(out_dir / MANIFEST, manifest)
+    entries = {entry["file"]: entry for entry in todo}
+    jobs = [(spec, e["scenario"], e["seed"], str(out_dir / e["file"])) for e in todo]
     bar = tqdm(total=len(manifest["shards"]), initial=len(manifest["shards"]) - len(jobs), desc="generate", unit="episode", disable=not progress)
+
+    def landed(result: tuple[str, dict]) -> None:
+        name, record = result
+        entries[name].update(record)
+        write_json_atomic(out_dir / MANIFEST, manifest)
+        bar.update()
+
     if workers <= 1:
         for job in jobs:
-            _generate_one(job)
-            bar.update()
+            landed(_generate_one(job))
     else:
         with mp.get_context("spawn").Pool(workers) as pool:
-            for _ in pool.imap_unordered(_generate_one, jobs):
-                bar.update()
+            for result in pool.imap_unordered(_generate_one, jobs):
+                landed(result)
     bar.close()
     return manifest
+
+
+def read_manifest(root: str | Path) -> dict:
+    """A dataset folder's manifest, refused (naming the folder or file) unless it is one."""
+    root = Path(root)
+    path = root / MANIFEST
+    if not path.is_file():
+        raise BadFileError(root, f"is not a bevenv dataset (no {MANIFEST})", "make one with `bevenv generate --out FOLDER`")
+    manifest = read_json(path, fix="delete it and run the same `bevenv generate` again (whole shards are kept)")
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_VERSION or not isinstance(manifest.get("shards"), list):
+        raise BadFileError(path, f"is not a bevenv dataset manifest (format {FORMAT_VERSION} with a list of shards)")
+    return manifest
+
+
+def dataset_shards(root: str | Path, manifest: dict | None = None) -> list[Shard]:
+    """The dataset's shards on disk, in the manifest's order."""
+    root = Path(root)
+    manifest = read_manifest(root) if manifest is None else manifest
+    fix = "run the same `bevenv generate` into the folder again to regenerate it"
+    return [Shard(root / e["file"], _record(e), fix) for e in manifest["shards"] if (root / e["file"]).exists()]
+
+
+def shard_scenario(name: str) -> str:
+    """The scenario of a shard file name (:func:`shard_name`)."""
+    return name.rsplit("-", 1)[0]
 
 
 # ---------------------------------------------------------------------- reading
@@ -201,11 +254,12 @@ class FrameDataset:
 
     def __init__(self, root: str | Path, cache_shards: int = 4):
         self.root = Path(root)
-        self.manifest = json.loads((self.root / MANIFEST).read_text())
-        self.files = [s["file"] for s in self.manifest["shards"] if (self.root / s["file"]).exists()]
+        self.manifest = read_manifest(self.root)
+        self._shards = dataset_shards(self.root, self.manifest)
+        self.files = [s.path.name for s in self._shards]
         if not self.files:
             raise ValueError(f"{self.root} has no shards yet; run `bevenv generate` first")
-        counts = [len(np.load(self.root / f)["step"]) for f in self.files]
+        counts = [len(s.read(("step",))["step"]) for s in self._shards]  # every shard verified up front
         self._index = [(k, i) for k, n in enumerate(counts) for i in range(n)]
         self._load = lru_cache(maxsize=cache_shards)(self._load_shard)
 
@@ -220,8 +274,7 @@ class FrameDataset:
         return [(self.files[k], rows) for k, rows in out.items()]
 
     def _load_shard(self, k: int) -> dict[str, np.ndarray]:
-        with np.load(self.root / self.files[k]) as z:
-            return {name: z[name] for name in z.files}
+        return self._shards[k].read()
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         k, t = self._index[i]

@@ -1,6 +1,8 @@
 """The HiVT-style predictor: geometry, masking, losses, the map setups, training, the feature cache."""
 
 import math
+import re
+import shutil
 from dataclasses import replace
 
 import numpy as np
@@ -20,6 +22,7 @@ from bevenv.agents.predictors.hivt.model import HivtModel, future_in_agent_frame
 from bevenv.agents.predictors.hivt.scene import collate, resample_polylines, scene_from_arrays
 from bevenv.agents.predictors.hivt.train import PredictorTrainOptions, export, train_predictor
 from bevenv.dataset import DatasetSpec, generate
+from bevenv.integrity import BadFileError
 from bevenv.predictor import make_predictor, validate_forecast
 from bevenv.types import FUTURE_STEPS, HISTORY_STEPS, NUM_MODES
 from perception_tiny import one_thread, tiny  # noqa: F401  (one_thread: autouse fixture)
@@ -185,6 +188,26 @@ def test_cache_features_stores_bev_and_decoded_map_per_sample_and_resumes(pred_d
     assert shard.stat().st_mtime_ns == before
     with pytest.raises(ValueError, match="features made with"):
         cache_features(root, features, FeatureSpec(str(root / "maptr-tiny.pt"), sample_stride=3), progress=False)
+
+
+def test_a_bad_feature_shard_is_named_and_written_again(pred_data, tmp_path):
+    root, features, _ = pred_data
+    copy = shutil.copytree(features, tmp_path / "features")
+    shard = next(copy.glob("*.npz"))
+    good = shard.read_bytes()
+    blob = bytearray(good)
+    blob[len(blob) // 2] ^= 0xFF
+    shard.write_bytes(bytes(blob))
+    with pytest.raises(BadFileError, match=re.escape(str(shard)) + ".*corrupt"):
+        load_samples(root, copy, "unc")
+    with pytest.warns(UserWarning, match=re.escape(str(shard))):
+        cache_features(root, copy, FeatureSpec(str(root / "maptr-tiny.pt")), progress=False)
+    with np.load(shard) as fresh, np.load(features / shard.name) as original:
+        assert all(np.array_equal(fresh[k], original[k]) for k in original.files)
+    assert len(load_samples(root, copy, "unc")) == len(load_samples(root, features, "unc"))
+    (copy / "manifest.json").write_text("{")
+    with pytest.raises(BadFileError, match=re.escape(str(copy / "manifest.json"))):
+        load_samples(root, copy, "unc")
 
 
 @pytest.mark.parametrize("setup", ["gt-map", "unc", "bev"])

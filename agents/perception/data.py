@@ -9,7 +9,6 @@ the previous frame of that episode, for temporal models.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +16,8 @@ import cv2
 import numpy as np
 import torch
 
-from bevenv.dataset import MANIFEST
+from bevenv.dataset import dataset_shards, read_manifest, shard_scenario
+from bevenv.integrity import Shard
 
 
 def resize_cameras(images: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -41,6 +41,9 @@ def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if (w, h) == tuple(size):
         return depth
     return np.stack([cv2.resize(d, tuple(size), interpolation=cv2.INTER_NEAREST) for d in depth])
+
+
+SHARD_KEYS = ("step", "png", "png_offsets", "intrinsics", "cam_to_ego", "ego_pose", "map_points", "map_classes", "map_mask")
 
 
 @dataclass
@@ -73,41 +76,42 @@ class MapFrames:
         self.poses, self.map_points, self.map_classes, self.steps = [], [], [], []
         files = []
         for root in self.roots:
-            manifest = json.loads((root / MANIFEST).read_text())
-            files += [(root / s["file"], s["scenario"]) for s in manifest["shards"] if (root / s["file"]).exists()]
+            manifest = read_manifest(root)
+            if depth and not manifest["spec"]["env_options"].get("depth"):
+                raise ValueError(f"{root} has no depth; generate the dataset with --depth or turn depth supervision off")
+            files += dataset_shards(root, manifest)
         if not files:
             raise ValueError(f"no shards in {[str(r) for r in self.roots]}; run `bevenv generate` first")
         if max_episodes is not None:
             files = files[:max_episodes]
         from tqdm import tqdm
 
-        for path, scenario in tqdm(files, desc="load", unit="episode", disable=not progress):
-            self._load(path, scenario, depth)
+        for shard in tqdm(files, desc="load", unit="episode", disable=not progress):
+            self._load(shard, depth)
 
-    def _load(self, path: Path, scenario: str, depth: bool) -> None:
-        with np.load(path) as z:
-            if depth and "depth" not in z.files:
-                raise ValueError(f"{path} has no depth; generate the dataset with --depth or turn depth supervision off")
-            num_cams = len(z["intrinsics"])
-            depth_png = None
-            if depth:
-                d = np.clip(np.round(z["depth"].astype(np.float32) * 100.0), 0, 65535).astype(np.uint16)
-                depth_png = [[cv2.imencode(".png", img)[1] for img in frame] for frame in d]
-            shard = _Shard(str(path), scenario, z["png"], z["png_offsets"], depth_png, z["intrinsics"], z["cam_to_ego"], num_cams)
-            k = len(self.shards)
-            self.shards.append(shard)
-            n = len(z["step"])
-            base = len(self.frame_shard)
-            mask, pts, cls = z["map_mask"], z["map_points"], z["map_classes"]
-            for t in range(n):
-                self.frame_shard.append(k)
-                self.frame_t.append(t)
-                self.prev.append(base + t - 1 if t > 0 else -1)
-                self.episode.append(k)
-                self.poses.append(z["ego_pose"][t].astype(np.float64))
-                self.map_points.append(pts[t][mask[t]].astype(np.float32))
-                self.map_classes.append(cls[t][mask[t]].astype(np.int64))
-                self.steps.append(int(z["step"][t]))
+    def _load(self, file: Shard, depth: bool) -> None:
+        z = file.read(SHARD_KEYS + (("depth",) if depth else ()))
+        num_cams = len(z["intrinsics"])
+        depth_png = None
+        if depth:
+            d = np.clip(np.round(z["depth"].astype(np.float32) * 100.0), 0, 65535).astype(np.uint16)
+            depth_png = [[cv2.imencode(".png", img)[1] for img in frame] for frame in d]
+        shard = _Shard(str(file.path), shard_scenario(file.path.name), z["png"], z["png_offsets"], depth_png,
+                       z["intrinsics"], z["cam_to_ego"], num_cams)
+        k = len(self.shards)
+        self.shards.append(shard)
+        n = len(z["step"])
+        base = len(self.frame_shard)
+        mask, pts, cls = z["map_mask"], z["map_points"], z["map_classes"]
+        for t in range(n):
+            self.frame_shard.append(k)
+            self.frame_t.append(t)
+            self.prev.append(base + t - 1 if t > 0 else -1)
+            self.episode.append(k)
+            self.poses.append(z["ego_pose"][t].astype(np.float64))
+            self.map_points.append(pts[t][mask[t]].astype(np.float32))
+            self.map_classes.append(cls[t][mask[t]].astype(np.int64))
+            self.steps.append(int(z["step"][t]))
 
     def __len__(self) -> int:
         return len(self.frame_shard)

@@ -11,7 +11,9 @@ memory reset at the episode's start, and temporal configs encode *every* frame i
 their memory is what it would be at 10 Hz; single-frame configs encode only the sampled
 frames. One output shard per dataset shard, written atomically, so an interrupted run
 resumes with the shards still missing. A manifest records the checkpoint and options, and a
-run with different ones into the same folder is refused.
+run with different ones into the same folder is refused. As for datasets
+(:mod:`bevenv.dataset`), the manifest records every shard's sha256 and size, readers check
+them, and a resumed run writes again any shard that fails.
 
 Sampled frames are the ones a predictor can be trained and scored on: a full 2 s history
 behind them and the full 3 s future ahead (``sample_steps``).
@@ -19,7 +21,6 @@ behind them and the full 3 s future ahead (``sample_steps``).
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -27,6 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bevenv.dataset import MANIFEST, FrameDataset, write_atomic
+from bevenv.integrity import BadFileError, Shard, read_json, write_json_atomic
 from bevenv.types import FUTURE_STEPS, HISTORY_STEPS, CameraFrame
 
 from .runtime import MapPerception
@@ -109,15 +111,39 @@ def episode_features(perception: MapPerception, frames: FrameDataset, indices: l
     return out
 
 
-def _check_or_write_manifest(out_dir: Path, manifest: dict) -> None:
-    path = out_dir / MANIFEST
-    if path.exists():
-        old = json.loads(path.read_text())
-        if old != manifest:
-            raise ValueError(f"{out_dir} holds features made with {old}, not {manifest}; use another --out")
-        return
+REWRITE = "run the same `bevenv cache-features` again to write it again"
+
+
+def read_feature_manifest(folder: str | Path) -> dict:
+    """A feature folder's manifest, refused (naming the folder or file) unless it is one."""
+    folder = Path(folder)
+    path = folder / MANIFEST
+    if not path.is_file():
+        raise BadFileError(folder, f"is not a `bevenv cache-features` folder (no {MANIFEST})")
+    manifest = read_json(path, fix="delete it and run the same `bevenv cache-features` again (whole shards are kept)")
+    if not isinstance(manifest, dict) or manifest.get("format") != FEATURES_FORMAT:
+        raise BadFileError(path, f"is not a map-feature manifest (format {FEATURES_FORMAT})")
+    return manifest
+
+
+def feature_shard(folder: str | Path, manifest: dict, name: str) -> Shard:
+    """The features of dataset shard ``name``, with the record the manifest holds of it."""
+    return Shard(Path(folder) / name, manifest.get("shards", {}).get(name), REWRITE)
+
+
+def _check_or_write_manifest(out_dir: Path, identity: dict) -> dict:
+    """The folder's manifest: ``identity`` (what made the features) and ``shards``, the
+    record of every shard written."""
+    if (out_dir / MANIFEST).exists():
+        old = read_feature_manifest(out_dir)
+        made_with = {k: v for k, v in old.items() if k != "shards"}
+        if made_with != identity:
+            raise ValueError(f"{out_dir} holds features made with {made_with}, not {identity}; use another --out")
+        return {**identity, "shards": old.get("shards", {})}
     out_dir.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(manifest, indent=1))
+    manifest = {**identity, "shards": {}}
+    write_json_atomic(out_dir / MANIFEST, manifest)
+    return manifest
 
 
 def cache_features(data_root: str | Path, out_dir: str | Path, spec: FeatureSpec, threads: int = 1,
@@ -128,11 +154,23 @@ def cache_features(data_root: str | Path, out_dir: str | Path, spec: FeatureSpec
                                max_elements=spec.max_elements)
     out_dir = Path(out_dir)
     ckpt = perception.checkpoint
-    _check_or_write_manifest(out_dir, {
+    manifest = _check_or_write_manifest(out_dir, {
         "format": FEATURES_FORMAT, "config": perception.cfg.name, "checkpoint_step": int(ckpt.get("step", 0)),
         "data": str(Path(data_root)), **asdict(spec),
     })
-    todo = [(name, rows) for name, rows in frames.episodes() if not (out_dir / name).exists()]
+    shards = manifest["shards"]
+    for stale in out_dir.glob("*.tmp"):  # a shard cut off mid-write
+        stale.unlink()
+    todo = []
+    for name, rows in frames.episodes():
+        record = feature_shard(out_dir, manifest, name).verify_or_remove()
+        if record is None:
+            shards.pop(name, None)
+            todo.append((name, rows))
+        else:
+            shards[name] = record
+    write_json_atomic(out_dir / MANIFEST, manifest)
     for name, rows in tqdm(todo, desc=f"features {perception.name}", unit="episode", disable=not progress):
-        write_atomic(out_dir / name, episode_features(perception, frames, rows, spec))
+        shards[name] = write_atomic(out_dir / name, episode_features(perception, frames, rows, spec))
+        write_json_atomic(out_dir / MANIFEST, manifest)
     return out_dir

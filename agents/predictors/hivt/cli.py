@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import shlex
 import sys
-from pathlib import Path
 
 from .config import SETUPS
 
@@ -14,6 +13,7 @@ def _cmd_train(args) -> int:
     from dataclasses import replace
 
     from .config import HivtConfig
+    from ...perception.features import read_feature_manifest
     from .data import load_samples
     from .train import PredictorTrainOptions, export, train_predictor
 
@@ -26,7 +26,7 @@ def _cmd_train(args) -> int:
     opts = PredictorTrainOptions(steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
                                  seed=args.seed, threads=args.threads, max_minutes=args.max_minutes)
     command = "bevenv " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    perception = None if features is None else json.loads((Path(features) / "manifest.json").read_text())["config"]
+    perception = None if features is None else read_feature_manifest(features)["config"]
     summary = train_predictor(cfg, samples, args.out, opts, perception=perception, command=command, progress=not args.quiet)
     print(json.dumps(summary))
     if args.export and not summary["interrupted"]:

@@ -14,22 +14,22 @@ open-loop scorer and the paper ("we only predict for agents within this percepti
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from bevenv.dataset import MANIFEST
+from bevenv.dataset import dataset_shards, shard_scenario
 from bevenv.predictor import PredictionInputs
 from bevenv.types import AgentHistory, VectorMap
 
-from ...perception.features import sample_steps
+from ...perception.features import feature_shard, read_feature_manifest, sample_steps
 from .config import HivtConfig
 from .scene import scene_from_arrays
 
 AGENT_KEYS = ("track_ids", "xy", "heading", "velocity", "size", "valid")
+GT_MAP_KEYS = ("map_points", "map_classes", "map_instance_ids", "map_mask")
 DEFAULT_RANGE = ((-15.0, 15.0), (-30.0, 30.0))  # bevenv.env.EnvConfig's perception range
 
 
@@ -83,33 +83,28 @@ def load_samples(data_root: str | Path, features: str | Path | None = None, setu
     needed for every setup but ``gt-map``; its sampled frames are used, so all setups (and
     the training-free baselines) are scored on the same frames."""
     root = Path(data_root)
-    for folder, what in ((root, "`bevenv generate --stride 1`"), (None if features is None else Path(features), "`bevenv cache-features`")):
-        if folder is not None and not (folder / MANIFEST).exists():
-            raise ValueError(f"{folder} is not a {what} folder (no {MANIFEST})")
-    manifest = json.loads((root / MANIFEST).read_text())
-    files = [s["file"] for s in manifest["shards"] if (root / s["file"]).exists()][:max_episodes]
+    shards = dataset_shards(root)[:max_episodes]
     if setup != "gt-map" and features is None:
         raise ValueError(f"setup {setup!r} reads the map model's outputs: pass features (a `bevenv cache-features` folder)")
     if features is not None:
-        feature_manifest = json.loads((Path(features) / MANIFEST).read_text())
+        feature_manifest = read_feature_manifest(features)
         sample_stride = feature_manifest["sample_stride"]
+    keys = [f"agents_{k}" for k in AGENT_KEYS] + ["step", "future_xy", "future_valid"]
+    keys += list(GT_MAP_KEYS) if setup == "gt-map" else []
     samples = []
-    for name in tqdm(files, desc="load samples", unit="episode", disable=not progress):
-        with np.load(root / name) as z:
-            keys = [f"agents_{k}" for k in AGENT_KEYS] + ["step", "future_xy", "future_valid"]
-            keys += ["map_points", "map_classes", "map_instance_ids", "map_mask"] if setup == "gt-map" else []
-            shard = {k: z[k] for k in keys}
+    for file in tqdm(shards, desc="load samples", unit="episode", disable=not progress):
+        name = file.path.name
+        shard = file.read(keys)
         feat = None
         if features is not None:
-            path = Path(features) / name
-            if not path.exists():
-                raise ValueError(f"{path} is missing: run `bevenv cache-features` on {root} first")
-            with np.load(path) as z:
-                feat = {k: z[k] for k in z.files}
+            feature_file = feature_shard(features, feature_manifest, name)
+            if not feature_file.path.exists():
+                raise ValueError(f"{feature_file.path} is missing: run `bevenv cache-features` on {root} first")
+            feat = feature_file.read()
             frames = feat["frame"]
         else:
             frames = sample_steps(shard["step"], sample_stride)
-        scenario = name.rsplit("-", 1)[0]
+        scenario = shard_scenario(name)
         for s, t in enumerate(frames):
             agents = {k: shard[f"agents_{k}"][t] for k in AGENT_KEYS}
             fut, fvalid = shard["future_xy"][t], shard["future_valid"][t]
@@ -127,13 +122,12 @@ def load_samples(data_root: str | Path, features: str | Path | None = None, setu
 
 def gt_maps(data_root: str | Path, samples: list[Sample]) -> list[VectorMap]:
     """The GT map of each sample (for privileged baselines scored on the same frames)."""
-    root = Path(data_root)
+    files = {file.path.name: file for file in dataset_shards(data_root)}
     cache: dict[str, dict] = {}
     out = []
     for smp in samples:
         if smp.episode not in cache:
-            with np.load(root / smp.episode) as z:
-                cache = {smp.episode: {k: z[k] for k in ("step", "map_points", "map_classes", "map_instance_ids", "map_mask")}}
+            cache = {smp.episode: files[smp.episode].read(("step", *GT_MAP_KEYS))}
         shard = cache[smp.episode]
         out.append(_gt_map(shard, int(np.flatnonzero(shard["step"] == smp.step)[0])))
     return out
