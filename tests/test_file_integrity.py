@@ -3,14 +3,23 @@
 import json
 import re
 import shutil
+import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
+from bevenv.agents.perception.checkpoint import (HASH_KEY, add_content_hash, checkpoint_hash, content_hash,
+                                                 load_checkpoint, read_checkpoint, save_atomic)
 from bevenv.agents.perception.data import MapFrames
+from bevenv.agents.perception.model import MapModel
 from bevenv.agents.predictors.hivt.data import load_samples
+from bevenv.cli import main
 from bevenv.dataset import DatasetSpec, FrameDataset, generate, shard_name
 from bevenv.integrity import BadFileError, sha256_bytes
+
+from perception_tiny import one_thread, tiny  # noqa: F401  (one_thread: autouse fixture)
 
 SPEC = DatasetSpec(("Intersection",), episodes=2, max_steps=6, env_options={"image_size": [64, 32], "ego": "autopilot"})
 
@@ -37,6 +46,7 @@ def flip_header(path):
     flip_at(path, 0)
 
 
+COMMITTED = Path(__file__).resolve().parents[1] / "checkpoints"
 CORRUPTIONS = [truncate, empty, flip_middle, flip_header]
 
 
@@ -134,3 +144,90 @@ def test_a_folder_that_is_not_a_dataset_is_named(tmp_path, reader):
     for folder in (tmp_path, tmp_path / "missing"):
         with pytest.raises(BadFileError, match=re.escape(str(folder)) + ": is not a bevenv dataset"):
             READERS[reader](folder)
+
+
+# ---------------------------------------------------------------------- checkpoints
+@pytest.fixture
+def checkpoint(tmp_path):
+    torch.manual_seed(0)
+    cfg = tiny("maptrv2")
+    path = tmp_path / "tiny.pt"
+    save_atomic({"format": "bevenv-map-model/1", "config": cfg.to_dict(), "model": MapModel(cfg).state_dict(), "step": 3}, path)
+    return path
+
+
+def flip_tensor_data(path):
+    """Flip one byte in the middle of the largest tensor's stored bytes."""
+    tensor = max(load_checkpoint(path)["model"].values(), key=lambda t: t.numel())
+    raw = tensor.numpy().tobytes()
+    at = path.read_bytes().find(raw)
+    assert at > 0
+    flip_at(path, at + len(raw) // 2)
+
+
+@pytest.mark.parametrize("corrupt", [truncate, empty, flip_header, flip_tensor_data])
+def test_a_damaged_checkpoint_is_refused_naming_it(checkpoint, corrupt):
+    corrupt(checkpoint)
+    with pytest.raises(BadFileError, match=re.escape(str(checkpoint))):
+        load_checkpoint(checkpoint)
+
+
+def test_files_that_are_not_checkpoints_are_named(tmp_path):
+    script = tmp_path / "some_file.py"
+    script.write_text("print('hello')\n")
+    torch.save([1, 2, 3], tmp_path / "list.pt")
+    for path, problem in ((script, "not a PyTorch checkpoint"), (tmp_path / "missing.pt", "does not exist"),
+                          (tmp_path, "is not a file"), (tmp_path / "list.pt", "not a bevenv map-model checkpoint")):
+        with pytest.raises(BadFileError, match=re.escape(str(path)) + ".*" + problem):
+            load_checkpoint(path)
+
+
+def test_the_content_hash_covers_every_tensor_and_value(checkpoint):
+    ckpt = load_checkpoint(checkpoint)
+    assert checkpoint_hash(checkpoint) == ckpt[HASH_KEY] == content_hash(ckpt)
+    name = next(iter(ckpt["model"]))
+    one_ulp = {**ckpt, "model": {**ckpt["model"], name: torch.nextafter(ckpt["model"][name], torch.tensor(1.0))}}
+    as_half = {**ckpt, "model": {k: v.half() for k, v in ckpt["model"].items()}}
+    assert content_hash({**ckpt, "model": dict(reversed(ckpt["model"].items()))}) == ckpt[HASH_KEY]  # canonical order
+    for changed in (one_ulp, as_half, {**ckpt, "step": 4}):
+        assert content_hash(changed) != ckpt[HASH_KEY]
+
+
+def test_an_old_checkpoint_warns_and_add_content_hash_changes_no_weight(tmp_path):
+    cfg = tiny("maptr")
+    old = {"format": "bevenv-map-model/1", "config": cfg.to_dict(), "model": MapModel(cfg).half().state_dict(),
+           "command": "bevenv train-map ...", "metrics": {"mAP": 0.5}}
+    path = tmp_path / "old.pt"
+    torch.save(old, path)
+    with pytest.warns(UserWarning, match="no content hash"):
+        load_checkpoint(path)
+    digest = add_content_hash(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        new = load_checkpoint(path)
+    assert new.pop(HASH_KEY) == digest == content_hash(old)
+    assert new.keys() == old.keys() and {k: v for k, v in new.items() if k != "model"} == {k: v for k, v in old.items() if k != "model"}
+    assert all(new["model"][k].dtype == v.dtype and torch.equal(new["model"][k], v) for k, v in old["model"].items())
+    assert add_content_hash(path) == digest  # once is enough
+
+
+@pytest.mark.parametrize("name", ["maptr", "maptrv2", "maptrv2-cl", "streammapnet", "hivt-unc-streammapnet"])
+def test_the_committed_checkpoints_carry_their_hash(name):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ckpt = read_checkpoint(COMMITTED / f"{name}.pt")
+    assert ckpt[HASH_KEY] == content_hash(ckpt)
+    assert f"| {name}.pt | {ckpt[HASH_KEY]} |" in (COMMITTED / "README.md").read_text()
+
+
+# ---------------------------------------------------------------------- the CLI: one line naming the file
+def test_eval_map_names_a_bad_checkpoint_or_shard(checkpoint, dataset, capsys):
+    args = ["eval-map", "--checkpoint", str(checkpoint), "--data", str(dataset), "--quiet"]
+    truncate(shard(dataset, 0))
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"bevenv: error: {shard(dataset, 0)}: is ") and "truncated" in err[0]
+    flip_tensor_data(checkpoint)
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"bevenv: error: {checkpoint}: its content no longer matches")
