@@ -221,13 +221,18 @@ def test_the_committed_checkpoints_carry_their_hash(name):
 
 
 # ---------------------------------------------------------------------- the CLI: one line naming the file
-def test_eval_map_names_a_bad_checkpoint_or_shard(checkpoint, dataset, capsys):
-    args = ["eval-map", "--checkpoint", str(checkpoint), "--data", str(dataset), "--quiet"]
-    truncate(shard(dataset, 0))
-    assert main(args) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(f"bevenv: error: {shard(dataset, 0)}: is ") and "truncated" in err[0]
+@pytest.mark.parametrize("command", ["eval-map", "train-map", "cache-features"])
+def test_the_map_commands_name_a_bad_shard_in_one_line(checkpoint, dataset, tmp_path, capsys, command):
+    args = {"eval-map": ["--checkpoint", str(checkpoint)], "cache-features": ["--checkpoint", str(checkpoint)],
+            "train-map": ["--config", "maptr", "--out", str(tmp_path / "run")]}[command]
+    empty(shard(dataset, 1))
+    assert main([command, *args, "--data", str(dataset), "--quiet"]) == 2
+    assert capsys.readouterr().err.splitlines() == [f"bevenv: error: {shard(dataset, 1)}: is empty (0 bytes); run the "
+                                                    "same `bevenv generate` into the folder again to regenerate it"]
+
+
+def test_eval_map_names_a_corrupt_checkpoint_in_one_line(checkpoint, dataset, capsys):
     flip_tensor_data(checkpoint)
-    assert main(args) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    assert main(["eval-map", "--checkpoint", str(checkpoint), "--data", str(dataset), "--quiet"]) == 2
+    err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and err[0].startswith(f"bevenv: error: {checkpoint}: its content no longer matches")
