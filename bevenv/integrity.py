@@ -2,8 +2,8 @@
 
 Every dataset or feature-cache shard is a ``.npz`` whose sha256 and size the folder's
 manifest records; :func:`read_npz` checks both before it parses a byte, and reads every
-member it returns in full, so ZIP's CRC-32 is checked too (the only check a shard from
-before hashes were recorded gets). Everything that is wrong with a file is a
+array it returns to its end, where ZIP checks its CRC-32 (the only check a shard from before
+hashes were recorded gets). Everything that is wrong with a file is a
 :class:`BadFileError`, a ``ValueError`` whose message starts with the file's path.
 """
 
@@ -13,13 +13,15 @@ import hashlib
 import io
 import json
 import os
-import zipfile
 import warnings
+import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+ZIP_MAGIC = b"PK\x03\x04"  # .npz and torch.save files are zip archives
 
 
 class BadFileError(ValueError):
@@ -95,14 +97,16 @@ def read_verified(path: str | Path, record: dict | None, fix: str | None = None)
 
 def parse_npz(path: str | Path, blob: bytes, keys=None, fix: str | None = None) -> dict[str, np.ndarray]:
     """The arrays ``keys`` (default: all) of the ``.npz`` bytes ``blob`` read from ``path``,
-    every one read in full (so ZIP checks its CRC-32)."""
+    each read to its end (where ZIP checks its CRC-32)."""
+    if not blob.startswith(ZIP_MAGIC):
+        raise BadFileError(path, "is not a .npz shard (no zip header): another kind of file, or its first bytes are corrupt", fix)
     try:
-        with zipfile.ZipFile(io.BytesIO(blob)) as zf:
-            members = {name.removesuffix(".npy"): name for name in zf.namelist()}
-            wanted = list(members) if keys is None else list(keys)
-            missing = [k for k in wanted if k not in members]
+        with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+            wanted = z.files if keys is None else list(keys)
+            missing = [k for k in wanted if k not in z.files]
             if not missing:
-                return {k: np.lib.format.read_array(io.BytesIO(zf.read(members[k])), allow_pickle=False) for k in wanted}
+                return {k: z[k] for k in wanted}
+            members = z.files
     except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError) as err:
         raise BadFileError(path, f"is not a readable .npz shard ({err})", fix) from err
     raise BadFileError(path, f"has no array {missing[0]!r} (it holds {sorted(members)})")

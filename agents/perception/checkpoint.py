@@ -23,14 +23,13 @@ from pathlib import Path
 
 import torch
 
-from bevenv.integrity import BadFileError
+from bevenv.integrity import ZIP_MAGIC, BadFileError  # torch.save writes zip files since PyTorch 1.6
 
 from .config import MapModelConfig
 from .model import MapModel
 
 FORMAT = "bevenv-map-model/1"
 HASH_KEY = "content_sha256"
-ZIP_MAGIC = b"PK\x03\x04"  # torch.save's format since PyTorch 1.6
 
 
 def _feed(h, value) -> None:
