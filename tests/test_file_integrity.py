@@ -19,7 +19,7 @@ from bevenv.cli import main
 from bevenv.dataset import DatasetSpec, FrameDataset, generate, shard_name
 from bevenv.integrity import BadFileError, sha256_bytes
 
-from perception_tiny import one_thread, tiny  # noqa: F401  (one_thread: autouse fixture)
+from perception_tiny import TINY, one_thread, tiny  # noqa: F401  (one_thread: autouse fixture)
 
 SPEC = DatasetSpec(("Intersection",), episodes=2, max_steps=6, env_options={"image_size": [64, 32], "ego": "autopilot"})
 
@@ -224,7 +224,8 @@ def test_the_committed_checkpoints_carry_their_hash(name):
 @pytest.mark.parametrize("command", ["eval-map", "train-map", "cache-features"])
 def test_the_map_commands_name_a_bad_shard_in_one_line(checkpoint, dataset, tmp_path, capsys, command):
     args = {"eval-map": ["--checkpoint", str(checkpoint)], "cache-features": ["--checkpoint", str(checkpoint)],
-            "train-map": ["--config", "maptr", "--out", str(tmp_path / "run")]}[command]
+            "train-map": ["--config", "maptr", "--out", str(tmp_path / "run"),
+                          *(f"--set={k}={json.dumps(v)}" for k, v in TINY.items())]}[command]
     empty(shard(dataset, 1))
     assert main([command, *args, "--data", str(dataset), "--quiet"]) == 2
     assert capsys.readouterr().err.splitlines() == [f"bevenv: error: {shard(dataset, 1)}: is empty (0 bytes); run the "
