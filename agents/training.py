@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import csv
-import hashlib
 import math
 import time
 from dataclasses import dataclass
@@ -154,14 +153,10 @@ def train_loop(state: LoopState, *, steps: int, max_minutes: float | None, log_e
     return state
 
 
-def checkpoint_fingerprint(source, model: torch.nn.Module) -> dict:
-    """What a loaded model came from, for result fingerprints: the checkpoint file's content
-    hash, or (for an in-memory checkpoint) a hash of the weights themselves."""
-    if isinstance(source, (str, Path)):
-        from ..eval.provenance import file_sha256
+def checkpoint_fingerprint(source, ckpt: dict) -> dict:
+    """What a loaded model came from, for result fingerprints: where it was read from and
+    its content hash (``content_sha256``, the one checkpoints/README.md lists)."""
+    from .perception.checkpoint import checkpoint_hash
 
-        return {"checkpoint": str(source), "checkpoint_sha256": file_sha256(source)}
-    h = hashlib.sha256()
-    for name, tensor in sorted(model.state_dict().items()):
-        h.update(name.encode() + b"\0" + tensor.detach().cpu().contiguous().numpy().tobytes())
-    return {"checkpoint": "in memory", "weights_sha256": h.hexdigest()}
+    return {"checkpoint": str(source) if isinstance(source, (str, Path)) else "in memory",
+            "checkpoint_sha256": checkpoint_hash(ckpt)}

@@ -34,7 +34,7 @@ from ..world import WorldState
 from ..wrappers import MAP_INPUTS, ForecastingModule, check_map_classes
 from .forecasting import PROTOCOLS, OpenLoopScorer, sample_means
 from .output import OutputLock
-from .provenance import component_fingerprint, producer, refuse_or_drop_stale
+from .provenance import component_fingerprint, file_sha256, producer, refuse_or_drop_stale
 from .summary import SummaryRow, summarize, write_summary
 
 RESULTS_FILE = "results.jsonl"
@@ -145,11 +145,11 @@ def load_perception(perception):
     """A Perception from a checkpoint path (cached per process, one torch thread) or as given."""
     if perception is None or not isinstance(perception, (str, Path)):
         return perception
-    key = str(perception)
+    key = f"{perception}@{file_sha256(perception)}"  # a file replaced under the same name is loaded again
     if key not in _PERCEPTION_CACHE:
         from ..agents.perception.runtime import MapPerception
 
-        _PERCEPTION_CACHE[key] = MapPerception(key, threads=1)
+        _PERCEPTION_CACHE[key] = MapPerception(str(perception), threads=1)
     return _PERCEPTION_CACHE[key]
 
 

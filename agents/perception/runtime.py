@@ -50,7 +50,7 @@ class MapPerception:
     def fingerprint(self) -> dict:
         """The checkpoint behind the features (for result fingerprints)."""
         return {"score_threshold": self.score_threshold, "max_elements": self.max_elements,
-                **checkpoint_fingerprint(self._source, self.model)}
+                **checkpoint_fingerprint(self._source, self.checkpoint)}
 
     @property
     def has_memory(self) -> bool:

@@ -46,7 +46,7 @@ class HivtPredictor(Predictor):
 
     def fingerprint(self) -> dict:
         """The checkpoint behind the forecasts (for result fingerprints)."""
-        return checkpoint_fingerprint(self._source, self.model)
+        return checkpoint_fingerprint(self._source, self.checkpoint)
 
     @torch.no_grad()
     def predict(self, inputs: PredictionInputs) -> Forecast:
