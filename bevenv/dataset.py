@@ -33,7 +33,8 @@ from tqdm import tqdm
 
 from . import frames
 from .env import BevEnv, idle_action
-from .integrity import BadFileError, Shard, file_record, npz_bytes, read_json, write_bytes_atomic, write_json_atomic
+from .atomic import write_bytes_atomic, write_json_atomic
+from .integrity import BadFileError, Shard, file_record, npz_bytes, read_json
 from .scenarios import get_scenario
 from .types import FUTURE_STEPS, HISTORY_STEPS
 from .world import WorldState

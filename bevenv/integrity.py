@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
 import warnings
 import zipfile
 import zlib
@@ -39,21 +38,6 @@ def sha256_bytes(blob: bytes) -> str:
 def file_record(blob: bytes) -> dict:
     """What a manifest records of a file written from ``blob``."""
     return {"sha256": sha256_bytes(blob), "bytes": len(blob)}
-
-
-def write_bytes_atomic(path: str | Path, blob: bytes) -> None:
-    """Write ``path`` so that a crash leaves the old file or the whole new one, never a part."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(blob)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def write_json_atomic(path: str | Path, obj) -> None:
-    write_bytes_atomic(path, json.dumps(obj, indent=1).encode())
 
 
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:

@@ -28,7 +28,8 @@ import numpy as np
 from tqdm import tqdm
 
 from bevenv.dataset import MANIFEST, FrameDataset, write_atomic
-from bevenv.integrity import BadFileError, Shard, read_json, write_json_atomic
+from bevenv.atomic import write_json_atomic
+from bevenv.integrity import BadFileError, Shard, read_json
 from bevenv.types import FUTURE_STEPS, HISTORY_STEPS, CameraFrame
 
 from .runtime import MapPerception
