@@ -9,6 +9,7 @@ import pytest
 from scipy.spatial.distance import cdist
 
 from bevenv.eval.metrics import (
+    AP_VARIANTS,
     MAP_AP_CLASSES,
     MapAPAccumulator,
     average_precision,
@@ -18,6 +19,12 @@ from bevenv.eval.metrics import (
     map_ap_metrics,
     match_frame,
     resample_polylines,
+)
+from bevenv.eval.metrics.polyline_buffer import (
+    buffer_pieces,
+    buffers_meet,
+    buffers_meet_matrix,
+    convex_pieces_meet,
 )
 from bevenv.types import MAP_POINTS, MapClass, VectorMap
 
@@ -106,7 +113,7 @@ def test_chamfer_is_symmetric_and_matches_brute_force():
             np.testing.assert_allclose(d[i, j], (pair.min(1).mean() + pair.min(0).mean()) / 2)
 
 
-def test_chamfer_max_distance_only_skips_pairs_beyond_it():
+def test_chamfer_max_distance_sets_exactly_the_pairs_beyond_it_to_inf():
     rng = np.random.default_rng(2)
     a = rng.uniform(-30, 30, (20, 1, 2)) + rng.normal(0, 1, (20, 10, 2))
     b = rng.uniform(-30, 30, (15, 1, 2)) + rng.normal(0, 1, (15, 10, 2))
@@ -114,8 +121,8 @@ def test_chamfer_max_distance_only_skips_pairs_beyond_it():
     pruned = chamfer_distance_matrix(a, b, max_distance=3.0)
     kept = np.isfinite(pruned)
     assert 0 < kept.sum() < kept.size
+    np.testing.assert_array_equal(kept, full <= 3.0)
     np.testing.assert_allclose(pruned[kept], full[kept])
-    assert (full[~kept] > 3.0).all()
     assert chamfer_distance_matrix(a[:0], b).shape == (0, 15)
 
 
@@ -259,10 +266,13 @@ def test_ranking_across_frames_matters():
 
 def test_prediction_of_another_class_does_not_match():
     line = segment(0, 0, 0, 20)
-    res = map_ap_metrics([(vmap([(BND, line)]), vmap([(DIV, line)]))], classes=[DIV, BND])
-    assert res["AP_divider"] == 0.0
-    assert math.isnan(res["AP_boundary"])
-    assert res["mAP"] == 0.0
+    frames = [(vmap([(BND, line)]), vmap([(DIV, line)]))]
+    for variant in AP_VARIANTS:
+        res = map_ap_metrics(frames, classes=[DIV, BND], variant=variant)
+        assert res["AP_divider"] == 0.0 and res["mAP"] == 0.0
+    assert map_ap_metrics(frames, classes=[DIV, BND])["AP_boundary"] == 0.0
+    pairs = map_ap_metrics(frames, classes=[DIV, BND], variant="all-pairs")
+    assert math.isnan(pairs["AP_boundary"])
 
 
 def test_empty_predictions_give_zero():
@@ -273,14 +283,23 @@ def test_empty_predictions_give_zero():
     assert acc.num_pred == {"divider": 0, "boundary": 0, "ped_crossing": 0}
 
 
-def test_class_without_ground_truth_is_nan_and_left_out_of_map():
+def test_class_without_ground_truth_counts_zero_for_maptr_and_is_left_out_for_all_pairs():
+    # Dividers and boundaries found perfectly, no crossing in the GT (the predicted one is a
+    # lone FP). MapTR's headline: crossing AP 0, mAP = (1 + 1 + 0) / 3 at every threshold.
+    # All-pairs: crossing NaN, mAP over the two classes with GT = 1.
     gt = [e for e in scene() if e[0] != PED]
-    pred = vmap(scene(), scores=np.linspace(1, 0.5, 6))  # includes a crossing: a lone FP
-    res = map_ap_metrics([(pred, vmap(gt))])
-    assert all(math.isnan(res[map_ap_key(PED, t)]) for t in (0.5, 1.0, 1.5, None))
-    assert res["AP_divider"] == 1.0 and res["AP_boundary"] == 1.0
-    assert res["mAP"] == 1.0 and res["mAP@0.5"] == 1.0
-    nothing = MapAPAccumulator().compute()
+    pred = vmap(scene(), scores=np.linspace(1, 0.5, 6))
+    maptr = map_ap_metrics([(pred, vmap(gt))])
+    assert all(maptr[map_ap_key(PED, t)] == 0.0 for t in (0.5, 1.0, 1.5, None))
+    assert maptr["AP_divider"] == 1.0 and maptr["AP_boundary"] == 1.0
+    for t in (0.5, 1.0, 1.5, None):
+        assert maptr[map_ap_key(None, t)] == pytest.approx(2 / 3)
+    pairs = map_ap_metrics([(pred, vmap(gt))], variant="all-pairs")
+    assert all(math.isnan(pairs[map_ap_key(PED, t)]) for t in (0.5, 1.0, 1.5, None))
+    assert pairs["AP_divider"] == 1.0 and pairs["AP_boundary"] == 1.0
+    assert pairs["mAP"] == 1.0 and pairs["mAP@0.5"] == 1.0
+    assert all(v == 0.0 for v in MapAPAccumulator().compute().values())
+    nothing = MapAPAccumulator(variants=["all-pairs"]).compute()
     assert all(math.isnan(v) for v in nothing.values())
 
 
@@ -341,6 +360,147 @@ def test_keys():
     assert map_ap_keys([DIV], [0.5]) == ("AP_divider@0.5", "AP_divider", "mAP@0.5", "mAP")
 
 
+# --- MapTR's buffer pre-filter (the "maptr" variant) ------------------------------------
+
+
+def polyline(*vertices):
+    return np.array(vertices, float)
+
+
+def test_issue_case_chamfer_0_6_but_buffers_apart_scores_zero():
+    # GT (0,0)-(1,0) and prediction (1.1,0)-(2.1,0), resampled to 100 points: each
+    # prediction point's nearest GT point is (1,0) and each GT point's is (1.1,0), so
+    # Chamfer = (mean(x - 1) + mean(1.1 - x)) / 2 = 0.6. Their flat-capped 2 m buffers are
+    # the boxes [0,1] x [-2,2] and [1.1,2.1] x [-2,2], 0.1 m apart: MapTR never scores the
+    # pair, so AP 0 at every threshold. All pairs: FP at 0.5 m, TP at 1.0 and 1.5 m.
+    gt, pred = segment(0, 0, 1, 0), segment(1.1, 0, 2.1, 0)
+    g, p = resample_polylines(gt[None]), resample_polylines(pred[None])
+    np.testing.assert_allclose(chamfer_distance_matrix(p, g), [[0.6]])
+    assert chamfer_distance_matrix(p, g, buffer_radius=2.0)[0, 0] == np.inf
+    frames = [(vmap([(DIV, pred)]), vmap([(DIV, gt)]))]
+    maptr = map_ap_metrics(frames, classes=[DIV])
+    assert [maptr[f"AP_divider@{t}"] for t in (0.5, 1.0, 1.5)] == [0.0, 0.0, 0.0]
+    pairs = map_ap_metrics(frames, classes=[DIV], variant="all-pairs")
+    assert [pairs[f"AP_divider@{t}"] for t in (0.5, 1.0, 1.5)] == [0.0, 1.0, 1.0]
+    # With MapTR's three classes and no boundary or crossing GT: all-pairs mAP = 2/3 over
+    # the divider alone, MapTR's mAP = 0 (its two absent classes count 0 as well).
+    assert map_ap_metrics(frames, variant="all-pairs")["mAP"] == pytest.approx(2 / 3)
+    assert map_ap_metrics(frames)["mAP"] == 0.0
+
+
+def test_touching_buffers_are_scored():
+    # Prediction (1,0)-(2,0) against GT (0,0)-(1,0): the boxes [0,1] and [1,2] share the
+    # edge x = 1 (shapely's intersects counts touching). Chamfer = (0.5 + 0.5) / 2 = 0.5,
+    # so a TP at every threshold (a distance equal to the threshold matches).
+    frames = [(vmap([(DIV, segment(1, 0, 2, 0))]), vmap([(DIV, segment(0, 0, 1, 0))]))]
+    res = map_ap_metrics(frames, classes=[DIV])
+    assert [res[f"AP_divider@{t}"] for t in (0.5, 1.0, 1.5)] == [1.0, 1.0, 1.0]
+
+
+def test_zero_length_polylines_match_only_in_all_pairs():
+    # A point-like GT and the same point predicted: Chamfer 0, but an empty buffer.
+    dot = np.full((MAP_POINTS, 2), 5.0)
+    frames = [(vmap([(DIV, dot)]), vmap([(DIV, dot)]))]
+    assert map_ap_metrics(frames, classes=[DIV], variant="all-pairs")["AP_divider"] == 1.0
+    assert map_ap_metrics(frames, classes=[DIV])["AP_divider"] == 0.0
+    assert not buffers_meet(dot, segment(4, 5, 6, 5)) and len(buffer_pieces(dot)) == 0
+
+
+def test_buffer_is_a_2_m_radius_band_with_flat_ends():
+    a = polyline((0, 0), (10, 0))
+    # Side by side: the two 2 m half-widths add up to 4 m.
+    assert buffers_meet(a, polyline((0, 3.9), (10, 3.9)))
+    assert buffers_meet(a, polyline((0, 4.0), (10, 4.0)))  # touching
+    assert not buffers_meet(a, polyline((0, 4.1), (10, 4.1)))
+    # End to end, flat caps: the ends are 3.04 m apart (round 2 m caps would meet), but the
+    # bands cover x in [0, 1] and [1.5, 2.5]; moved back to x = 0.9 they overlap.
+    short = polyline((0, 0), (1, 0))
+    assert not buffers_meet(short, polyline((1.5, 3), (2.5, 3)))
+    assert buffers_meet(short, polyline((0.9, 3), (2.0, 3)))
+    assert buffers_meet(short, polyline((0.9, 3.9), (2.0, 3.9)))
+    assert not buffers_meet(short, polyline((0.9, 4.1), (2.0, 4.1)))
+
+
+def _rotated(points, angle, shift=(0.0, 0.0), mirror=False):
+    c, s = np.cos(angle), np.sin(angle)
+    pts = np.asarray(points, float) * ([1.0, -1.0] if mirror else [1.0, 1.0])
+    return pts @ np.array([[c, -s], [s, c]]).T + shift
+
+
+@pytest.mark.parametrize("mirror", [False, True])
+def test_mitre_join_reaches_the_corner_of_a_right_angle(mirror):
+    # Left turn at (10,0): the outer mitre is the square [10,12] x [-2,0], its corner (12,-2)
+    # 2 sqrt(2) = 2.83 m from the vertex along d = (1,-1)/sqrt(2); the rectangles reach only
+    # sqrt(2) along d and a round join 2. A segment along d whose flat-capped buffer starts
+    # D m along d meets it iff D <= 2.83. Mirrored (a right turn) the same holds.
+    corner = _rotated([(0, 0), (10, 0), (10, 10)], 0.0, mirror=mirror)
+    d = np.array([1.0, -1.0]) / np.sqrt(2) * ([1.0, -1.0] if mirror else [1.0, 1.0])
+    for reach, meets in ((2.7, True), (2.95, False)):
+        b = np.array([10.0, 0.0]) + np.outer([reach, reach + 5.0], d)
+        assert buffers_meet(corner, b) is meets, reach
+
+
+def test_limited_mitre_is_cut_at_five_radii():
+    # Hairpin (0,-1) -> (10,0) -> (0,1): the offset lines meet 2 / cos(turn / 2) = 20.1 m
+    # beyond the vertex (mitre ratio 10.05 > 5), so the mitre is cut at 5 x 2 = 10 m: x = 20.
+    # A short vertical segment at x0 has the band [x0 - 2, x0 + 2]: meets iff x0 <= 22.
+    hairpin = polyline((0, -1), (10, 0), (0, 1))
+    assert buffers_meet(hairpin, polyline((21.9, -0.1), (21.9, 0.1)))
+    assert not buffers_meet(hairpin, polyline((22.1, -0.1), (22.1, 0.1)))
+    # An exact reversal gets no mitre (GEOS bevels it): the band stops at x = 10.
+    reversal = polyline((0, 0), (10, 0), (5, 0))
+    assert buffers_meet(reversal, polyline((11.9, -0.1), (11.9, 0.1)))
+    assert not buffers_meet(reversal, polyline((12.1, -0.1), (12.1, 0.1)))
+
+
+def test_convex_pieces_meet_uses_every_edge_normal():
+    square = polyline((0, 0), (1, 0), (1, 1), (0, 1))[None]
+    assert convex_pieces_meet(square, square + 1.0)[0]  # corners touch at (1, 1)
+    assert not convex_pieces_meet(square, square + [1.001, 0])[0]
+    # Only the triangle's hypotenuse x + y = 1 separates it from [0.6, 1.6]^2 (min x + y =
+    # 1.2): the bounding boxes overlap, the polygons do not.
+    triangle = polyline((0, 0), (1, 0), (0, 1), (0, 1))[None]
+    assert not convex_pieces_meet(triangle, square + 0.6)[0]
+    assert convex_pieces_meet(triangle, square + 0.45)[0]
+
+
+def test_buffer_test_is_symmetric_and_invariant_to_rigid_motion():
+    rng = np.random.default_rng(7)
+    lines = [np.cumsum(rng.normal(0, 3, (int(rng.integers(2, 6)), 2)), axis=0) for _ in range(24)]
+    pairs = [(lines[i], lines[i + 1]) for i in range(0, 24, 2)]
+    results = [buffers_meet(a, b) for a, b in pairs]
+    assert 0 < sum(results) < len(results)  # both outcomes occur
+    for (a, b), meets in zip(pairs, results):
+        assert buffers_meet(b, a) is meets
+        assert buffers_meet(a[::-1], b) is meets
+        for mirror in (False, True):
+            moved = [_rotated(x, 1.1, (30.0, -7.0), mirror) for x in (a, b)]
+            assert buffers_meet(*moved) is meets
+
+
+def test_buffers_meet_matrix_tests_only_the_asked_pairs():
+    a = np.stack([segment(0, 0, 1, 0, 10), segment(0, 10, 1, 10, 10)])
+    b = np.stack([segment(1.5, 0, 2, 0, 10), segment(0, 3, 1, 3, 10), segment(0, 9, 1, 9, 10)])
+    asked = np.array([[True, True, True], [True, True, False]])
+    # 0.5 m end to end, 3 m side by side, 9 m; 10 m, 7 m, and 1 m side by side (not asked).
+    expected = np.array([[False, True, False], [False, False, False]])
+    np.testing.assert_array_equal(buffers_meet_matrix(a, b, asked), expected)
+    assert buffers_meet(a[1], b[2])
+
+
+def test_variants_kept_together_equal_separate_runs():
+    frames = [(vmap(p, s), vmap(g)) for p, g, s in _noisy_frames(8, 3)]
+    # The issue's case as an extra frame makes the variants differ.
+    frames.append((vmap([(DIV, segment(1.1, 0, 2.1, 0))]), vmap([(DIV, segment(0, 0, 1, 0))])))
+    acc = MapAPAccumulator(variants=AP_VARIANTS)
+    for f in frames:
+        acc.add(*f)
+    for variant in AP_VARIANTS:
+        assert acc.compute(variant) == pytest.approx(map_ap_metrics(frames, variant=variant))
+    assert acc.compute() == acc.compute("maptr")
+    assert acc.compute("maptr")["AP_divider@1.0"] < acc.compute("all-pairs")["AP_divider@1.0"]
+
+
 # --- bad input --------------------------------------------------------------------------
 
 
@@ -372,6 +532,19 @@ def test_bad_inputs():
         (lambda: MapAPAccumulator(classes=()), "at least one MapClass"),
         (lambda: MapAPAccumulator(classes=(DIV, DIV)), "classes must be distinct"),
         (lambda: MapAPAccumulator(num_points=1), "num_points must be an integer >= 2"),
+        (lambda: MapAPAccumulator(variants=("maptr", "nearest")),
+         "unknown AP variant 'nearest'; accepted: maptr, all-pairs"),
+        (lambda: MapAPAccumulator(variants="maptr"), "variants must be a sequence"),
+        (lambda: MapAPAccumulator(variants=("maptr", "maptr")), "distinct AP variants"),
+        (lambda: MapAPAccumulator(variants=()), "distinct AP variants, at least one"),
+        (lambda: MapAPAccumulator().compute("all-pairs"),
+         "AP variant 'all-pairs' was not kept; this accumulator keeps maptr"),
+        (lambda: map_ap_metrics([], variant="MapTR"), "unknown AP variant 'MapTR'"),
+        (lambda: chamfer_distance_matrix(np.zeros((1, 2, 2)), np.zeros((1, 2, 2)), buffer_radius=-2),
+         "buffer_radius must be a finite distance > 0"),
+        (lambda: buffer_pieces(np.zeros((3, 2)), radius=0.0), "radius must be a finite distance"),
+        (lambda: buffer_pieces(np.zeros((3, 2)), mitre_limit=0.5), "mitre_limit must be .* >= 1"),
+        (lambda: buffer_pieces(np.zeros((3, 3))), r"line must have shape \(P, 2\)"),
         (lambda: MapAPAccumulator().add(pts, good), "pred must be a bevenv.types.VectorMap"),
         (lambda: MapAPAccumulator().add(VectorMap(pts[..., :1], cls, ids), good),
          r"pred.points must have shape \(M, P, 2\)"),

@@ -5,7 +5,8 @@ Each metric is a pure numpy function returning one value per agent, shape (N,).
 which is also what ``open_loop_metrics`` returns by default.
 
 Vector-map detection (MapTR's Chamfer AP / mAP) lives in ``map_ap``: accumulate frames with
-``MapAPAccumulator`` and read the keys listed by ``map_ap_keys``.
+``MapAPAccumulator`` and read the keys listed by ``map_ap_keys``; ``AP_VARIANTS`` names MapTR's
+buffer-filtered headline (the default) and the all-pairs variant.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from .displacement import (
     validate_inputs,
 )
 from .map_ap import (
+    AP_VARIANTS,
     MAP_AP_CLASSES,
     MAP_AP_NUM_POINTS,
     MAP_AP_THRESHOLDS_M,
@@ -103,6 +105,7 @@ __all__ = [
     "MAP_AP_NUM_POINTS",
     "MAP_AP_THRESHOLDS_M",
     "MATCHING_MODES",
+    "AP_VARIANTS",
     "METRICS",
     "MISS_THRESHOLD_M",
     "STEP_SECONDS",

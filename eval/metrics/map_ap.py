@@ -17,20 +17,37 @@ The protocol of MapTR (Liao et al., ICLR 2023), kept by MapTRv2, StreamMapNet an
 4. All predictions of a class over all frames are ranked by score (ties keep the order
    they were added in) and AP is mmdet's ``average_precision(mode="area")``: the area under
    the precision-recall curve after making precision monotone non-increasing.
-5. ``AP_<class>`` is the mean of the class's AP over the thresholds (0.5, 1.0, 1.5 m);
-   ``mAP`` is the mean of those over the classes that have at least one ground truth in the
-   evaluated set. A class without ground truth reports NaN and is left out of ``mAP``.
+5. ``AP_<class>`` is the mean of the class's AP over the thresholds (0.5, 1.0, 1.5 m) and
+   ``mAP`` the mean of those over the classes; ``mAP@<t>`` is the mean over the classes at
+   one threshold.
+
+Two variants (``variant=``, ``bevenv eval-map --ap-variant``):
+
+- ``"maptr"`` (the default) is MapTR's headline number. Only pairs whose buffers intersect
+  are scored (``polyline_buffer``: each resampled polyline buffered by a 2 m radius, flat
+  caps, mitre joins, as MapTR's ``custom_polyline_score`` does with shapely; the band is 4 m
+  wide and ends square at the polyline's ends); any other pair never matches, as MapTR's
+  score of -100 for it never does. So GT (0,0)-(1,0) and a prediction (1.1,0)-(2.1,0) do not
+  match at any threshold although their Chamfer distance is 0.6 m, and a zero-length
+  polyline (empty buffer) matches nothing. A class with no ground truth in the evaluated set
+  has AP 0 and counts in every mean, as in MapTR's ``NuscMap_chamfer/mAP =
+  cls_aps.mean(0).mean()`` (its ``average_precision`` gives 0 for such a class: recall is
+  0 / eps). MapTR's per-threshold table printed by ``eval_map`` averages only the classes
+  with ground truth; here ``mAP@<t>`` counts every class like the headline, so ``mAP`` is
+  the mean of the ``mAP@<t>``.
+- ``"all-pairs"`` scores every pair (the project's metric before MapTR's pre-filter was
+  added) and leaves classes without ground truth out: their AP is NaN and the means run over
+  the classes that have ground truth (NaN when none has).
 
 Matching happens in ``MapAPAccumulator.add`` as frames come, since it never looks across
 frames; only (score, true-positive-per-threshold) pairs and ground-truth counts are kept,
-so memory grows by a few bytes per prediction.
+so memory grows by a few bytes per prediction. One accumulator can keep several variants
+from the same frames (``variants=``): the Chamfer distances are computed once.
 
-Differences from MapTR's code: MapTR only computes the Chamfer distance for pairs whose
-2 m-wide shapely buffers intersect (others never match), which rejects pairs far apart and
-zero-length polylines (their buffer is empty); here every pair is scored except those whose
-bounding boxes are further apart than the largest threshold, which is exact because such a
-pair's Chamfer distance exceeds that gap. MapTR sorts with ``np.argsort`` (unstable), so its
-order of equal scores is arbitrary; here it is stable.
+Differences from MapTR's code: pairs whose Chamfer distance is above the largest threshold
+are not tested for buffer intersection, since they cannot match either way; the buffer
+geometry agrees with GEOS to within ``r / 100`` (see ``polyline_buffer``). MapTR sorts with
+``np.argsort`` (unstable), so its order of equal scores is arbitrary; here it is stable.
 """
 
 from __future__ import annotations
@@ -42,6 +59,8 @@ from numpy.typing import NDArray
 
 from bevenv.types import MapClass, VectorMap
 
+from .polyline_buffer import MAPTR_BUFFER_RADIUS_M, buffers_meet_matrix
+
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
@@ -49,6 +68,7 @@ MAP_AP_THRESHOLDS_M: tuple[float, ...] = (0.5, 1.0, 1.5)
 MAP_AP_CLASSES: tuple[MapClass, ...] = (MapClass.DIVIDER, MapClass.BOUNDARY, MapClass.PED_CROSSING)
 MAP_AP_NUM_POINTS = 100  # MapTR's fixed sample count for evaluation
 MATCHING_MODES: tuple[str, ...] = ("maptr", "best_unmatched")
+AP_VARIANTS: tuple[str, ...] = ("maptr", "all-pairs")  # the first is the default
 
 _CHUNK_ELEMENTS = 1 << 22  # bound on the (pairs, n, m) squared-distance block per step
 _KNOWN_CLASSES = frozenset(int(c) for c in MapClass)
@@ -137,6 +157,21 @@ def _check_matching(matching: str) -> str:
     return matching
 
 
+def _check_variant(variant: str) -> str:
+    if variant not in AP_VARIANTS:
+        raise ValueError(f"unknown AP variant {variant!r}; accepted: {', '.join(AP_VARIANTS)}")
+    return variant
+
+
+def _check_variants(variants: Sequence[str]) -> tuple[str, ...]:
+    if isinstance(variants, str):
+        raise ValueError(f"variants must be a sequence of AP variants, e.g. ({variants!r},)")
+    out = tuple(_check_variant(v) for v in variants)
+    if not out or len(set(out)) != len(out):
+        raise ValueError(f"variants must name distinct AP variants, at least one; got {variants!r}")
+    return out
+
+
 def _check_map(
     vector_map: VectorMap, what: str
 ) -> tuple[FloatArray, NDArray[np.int64], FloatArray]:
@@ -222,20 +257,38 @@ def _box_gap(pred: FloatArray, gt: FloatArray) -> FloatArray:
     return np.linalg.norm(gap, axis=-1)
 
 
+def _check_distance(value: float | None, name: str) -> None:
+    if value is not None and not (np.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite distance > 0 m; got {value!r}")
+
+
+def _outside_buffers_to_inf(
+    distances: FloatArray, pred: FloatArray, gt: FloatArray, radius: float
+) -> FloatArray:
+    """``distances`` with ``inf`` for every pair whose buffers of ``radius`` do not meet."""
+    meet = buffers_meet_matrix(pred, gt, np.isfinite(distances), radius)
+    return np.where(meet, distances, np.inf)
+
+
 def chamfer_distance_matrix(
-    pred_points: NDArray, gt_points: NDArray, max_distance: float | None = None
+    pred_points: NDArray,
+    gt_points: NDArray,
+    max_distance: float | None = None,
+    buffer_radius: float | None = None,
 ) -> FloatArray:
     """(P, G) symmetric Chamfer distance in metres between every prediction and ground truth.
 
     ``pred_points`` (P, n, 2) and ``gt_points`` (G, m, 2) are compared point set to point
-    set as given (resample them first for MapTR's metric). With ``max_distance``, pairs
-    whose bounding boxes are more than that far apart are returned as ``inf`` without being
-    computed: their Chamfer distance is larger than the gap anyway.
+    set as given (resample them first for MapTR's metric). With ``max_distance``, every pair
+    further apart than that is ``inf`` (pairs whose bounding boxes are further apart are not
+    even computed: their Chamfer distance exceeds the gap). With ``buffer_radius`` (MapTR:
+    2 m), every pair whose flat-capped, mitre-joined buffers of that radius do not intersect
+    is ``inf`` too (``polyline_buffer``).
     """
     pred = _check_points(pred_points, "pred_points")
     gt = _check_points(gt_points, "gt_points")
-    if max_distance is not None and not (np.isfinite(max_distance) and max_distance > 0):
-        raise ValueError(f"max_distance must be a finite distance > 0 m; got {max_distance!r}")
+    _check_distance(max_distance, "max_distance")
+    _check_distance(buffer_radius, "buffer_radius")
     out = np.full((pred.shape[0], gt.shape[0]), np.inf)
     if out.size == 0:
         return out
@@ -244,6 +297,10 @@ def chamfer_distance_matrix(
     else:
         pi, gi = np.nonzero(_box_gap(pred, gt) <= max_distance)
     out[pi, gi] = _chamfer_pairs(pred[pi], gt[gi])
+    if max_distance is not None:
+        out[out > max_distance] = np.inf
+    if buffer_radius is not None:
+        out = _outside_buffers_to_inf(out, pred, gt, buffer_radius)
     return out
 
 
@@ -342,7 +399,8 @@ class MapAPAccumulator:
 
     Map elements of a class outside ``classes`` are ignored (e.g. CENTERLINE by default);
     elements of a class that is not a MapClass raise. Predictions without scores count as
-    score 1.0; ground-truth scores are ignored.
+    score 1.0; ground-truth scores are ignored. ``variants`` (``AP_VARIANTS``) are kept side
+    by side from the same distances; ``compute(variant)`` reads one, the first by default.
     """
 
     def __init__(
@@ -351,11 +409,13 @@ class MapAPAccumulator:
         thresholds: Sequence[float] = MAP_AP_THRESHOLDS_M,
         num_points: int = MAP_AP_NUM_POINTS,
         matching: str = "maptr",
+        variants: Sequence[str] = AP_VARIANTS[:1],
     ) -> None:
         self.classes = _check_classes(classes)
         self.thresholds = tuple(float(t) for t in _check_thresholds(thresholds))
         self.num_points = _check_num_points(num_points)
         self.matching = _check_matching(matching)
+        self.variants = _check_variants(variants)
         self.reset()
 
     def reset(self) -> None:
@@ -363,7 +423,9 @@ class MapAPAccumulator:
         self.num_frames = 0
         self._num_gt = {c: 0 for c in self.classes}
         self._scores: dict[MapClass, list[FloatArray]] = {c: [] for c in self.classes}
-        self._tp: dict[MapClass, list[BoolArray]] = {c: [] for c in self.classes}
+        self._tp: dict[tuple[str, MapClass], list[BoolArray]] = {
+            (v, c): [] for v in self.variants for c in self.classes
+        }
 
     def add(self, pred: VectorMap, gt: VectorMap) -> None:
         """Match one frame's predicted map against its ground-truth map and keep the result."""
@@ -376,7 +438,14 @@ class MapAPAccumulator:
             p_res = resample_polylines(pred_pts[pm], self.num_points)
             g_res = resample_polylines(gt_pts[gm], self.num_points)
             dist = chamfer_distance_matrix(p_res, g_res, max_distance=max_thr)
-            self._tp[c].append(match_frame(dist, scores, self.thresholds, self.matching))
+            for variant in self.variants:
+                scored = (
+                    dist
+                    if variant == "all-pairs"
+                    else _outside_buffers_to_inf(dist, p_res, g_res, MAPTR_BUFFER_RADIUS_M)
+                )
+                tp = match_frame(scored, scores, self.thresholds, self.matching)
+                self._tp[variant, c].append(tp)
             self._scores[c].append(scores)
             self._num_gt[c] += int(gm.sum())
         self.num_frames += 1
@@ -391,28 +460,38 @@ class MapAPAccumulator:
         """Predicted elements seen per class name."""
         return {c.name.lower(): int(sum(s.size for s in self._scores[c])) for c in self.classes}
 
-    def compute(self) -> dict[str, float]:
-        """``AP_<class>@<t>``, ``AP_<class>`` (mean over thresholds), ``mAP@<t>`` and ``mAP``.
+    def compute(self, variant: str | None = None) -> dict[str, float]:
+        """``AP_<class>@<t>``, ``AP_<class>`` (mean over thresholds), ``mAP@<t>`` and ``mAP``
+        of one of ``variants`` (the first by default).
 
-        Classes with no ground truth are NaN and left out of the mAP keys; with no such class
-        at all the mAP keys are NaN too. Keys are listed by ``map_ap_keys``.
+        A class with no ground truth has AP 0 and counts in the means for ``"maptr"``; for
+        ``"all-pairs"`` it is NaN and left out of the mAP keys, which are NaN when no class
+        has ground truth. Keys are listed by ``map_ap_keys``.
         """
+        variant = self.variants[0] if variant is None else _check_variant(variant)
+        if variant not in self.variants:
+            kept = ", ".join(self.variants)
+            raise ValueError(f"AP variant {variant!r} was not kept; this accumulator keeps {kept}")
         out: dict[str, float] = {}
         per_class = np.full((len(self.classes), len(self.thresholds)), np.nan)
         for i, c in enumerate(self.classes):
             scores = np.concatenate([np.zeros(0), *self._scores[c]])
-            tp = np.concatenate([np.zeros((0, len(self.thresholds)), bool), *self._tp[c]])
+            tp = np.concatenate([np.zeros((0, len(self.thresholds)), bool), *self._tp[variant, c]])
             ranked = tp[np.argsort(-scores, kind="stable")]
-            for t, threshold in enumerate(self.thresholds):
+            for t in range(len(self.thresholds)):
                 per_class[i, t] = average_precision(ranked[:, t], self._num_gt[c])
+        if variant == "maptr":  # MapTR: a class without ground truth has AP 0 and counts
+            per_class = np.nan_to_num(per_class, nan=0.0)
+        counted = ~np.isnan(per_class[:, 0])
+        for i, c in enumerate(self.classes):
+            for t, threshold in enumerate(self.thresholds):
                 out[map_ap_key(c, threshold)] = float(per_class[i, t])
             out[map_ap_key(c)] = float(per_class[i].mean())
-        has_gt = np.array([self._num_gt[c] > 0 for c in self.classes])
         for t, threshold in enumerate(self.thresholds):
             out[map_ap_key(None, threshold)] = (
-                float(per_class[has_gt, t].mean()) if has_gt.any() else float("nan")
+                float(per_class[counted, t].mean()) if counted.any() else float("nan")
             )
-        out[map_ap_key(None)] = float(per_class[has_gt].mean()) if has_gt.any() else float("nan")
+        out[map_ap_key(None)] = float(per_class[counted].mean()) if counted.any() else float("nan")
         return out
 
 
@@ -423,9 +502,10 @@ def map_ap_metrics(
     thresholds: Sequence[float] = MAP_AP_THRESHOLDS_M,
     num_points: int = MAP_AP_NUM_POINTS,
     matching: str = "maptr",
+    variant: str = AP_VARIANTS[0],
 ) -> dict[str, float]:
     """Chamfer AP / mAP of (pred, gt) map pairs, one per frame: ``MapAPAccumulator`` in one call."""
-    acc = MapAPAccumulator(classes, thresholds, num_points, matching)
+    acc = MapAPAccumulator(classes, thresholds, num_points, matching, variants=(variant,))
     for pred, gt in frames:
         acc.add(pred, gt)
     return acc.compute()
