@@ -102,6 +102,26 @@ def test_eval_map_uses_the_accumulator(dataset, monkeypatch):
     assert perfect["mAP"] == pytest.approx(1.0)
 
 
+def test_eval_map_reports_both_ap_variants_from_one_pass(dataset):
+    from bevenv.agents.perception.evaluate import format_metrics
+    from bevenv.eval.metrics import AP_VARIANTS
+
+    cfg = tiny("maptrv2-cl")
+    frames = MapFrames(dataset)
+    torch.manual_seed(0)
+    model = MapModel(cfg)
+    both = evaluate_map(model, cfg, frames, progress=False, ap_variants=AP_VARIANTS)
+    assert set(both["variants"]) == {"maptr", "all-pairs"} and both["ap_variant"] == "maptr"
+    for variant in AP_VARIANTS:
+        alone = evaluate_map(model, cfg, frames, progress=False, ap_variants=(variant,))
+        assert "variants" not in alone and alone["ap_variant"] == variant
+        keys = [k for k in alone if k.startswith(("AP_", "mAP"))]
+        assert {k: alone[k] for k in keys} == {k: both["variants"][variant][k] for k in keys}
+    assert {k: both[k] for k in both["variants"]["maptr"]} == both["variants"]["maptr"]
+    text = format_metrics(both, cfg.classes)
+    assert "MapTR's AP" in text and "all-pairs AP" in text
+
+
 def _checkpoint(tmp_path, name):
     torch.manual_seed(0)
     cfg = tiny(name)
@@ -153,6 +173,11 @@ def test_cli_registers_the_commands():
         assert parser.parse_args([cmd] + {"train-map": ["--config", "maptr", "--data", "x", "--out", "y"],
                                           "eval-map": ["--checkpoint", "c", "--data", "d"],
                                           "bench-map": [], "bev-figure": ["--checkpoints", "c"]}[cmd]).command == cmd
+    eval_map = ["eval-map", "--checkpoint", "c", "--data", "d"]
+    assert parser.parse_args(eval_map).ap_variant == "maptr"
+    assert parser.parse_args(eval_map + ["--ap-variant", "both"]).ap_variant == "both"
+    with pytest.raises(SystemExit):
+        parser.parse_args(eval_map + ["--ap-variant", "nearest"])
 
 
 def test_bench_reports_every_stage():

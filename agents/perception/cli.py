@@ -12,7 +12,11 @@ import shlex
 import sys
 from pathlib import Path
 
+from bevenv.eval.metrics.map_ap import AP_VARIANTS
+
 from .config import CONFIG_NAMES
+
+_AP_VARIANT_CHOICES = {**{v: (v,) for v in AP_VARIANTS}, "both": AP_VARIANTS}
 
 
 def _paths(text: str) -> list[str]:
@@ -81,7 +85,7 @@ def _cmd_eval(args) -> int:
     model, cfg, ckpt = model_from_checkpoint(args.checkpoint)
     frames = MapFrames(args.data, progress=not args.quiet)
     metrics = evaluate_map(model, cfg, frames, score_threshold=args.score_threshold, max_frames=args.max_frames,
-                           progress=not args.quiet)
+                           progress=not args.quiet, ap_variants=_AP_VARIANT_CHOICES[args.ap_variant])
     print(f"{cfg.name}: {args.checkpoint} (step {ckpt.get('step', '?')}, {ckpt.get('train_seconds', 0) / 60:.1f} training minutes)")
     print(format_metrics(metrics, cfg.classes))
     if args.out:
@@ -168,6 +172,10 @@ def add_commands(sub) -> None:
     ev.add_argument("--score-threshold", type=float, default=0.0)
     ev.add_argument("--threads", type=int, default=2)
     ev.add_argument("--out", default=None, help="write the metrics as JSON here")
+    ev.add_argument("--ap-variant", choices=tuple(_AP_VARIANT_CHOICES), default="maptr",
+                    help="maptr: MapTR's headline AP (only pairs whose 2 m-radius buffers intersect are "
+                         "scored; classes without GT count 0), the default; all-pairs: every pair scored, "
+                         "classes without GT left out; both: the two from one forward pass")
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(func=_cmd_eval)
 

@@ -5,7 +5,9 @@ episode (aligned by ego motion) and drop it at the next. Every frame's predictio
 queries' top-k (query, class) pairs above ``score_threshold``, MapTR's protocol) is
 matched against its GT map with :class:`bevenv.eval.metrics.map_ap.MapAPAccumulator`.
 Classes scored are the model's own (centerlines included for ``maptrv2-cl``); for a model
-with centerlines the MapTR three-class mAP is reported too (``mAP_3class``).
+with centerlines the MapTR three-class mAP is reported too (``mAP_3class``). Several AP
+variants (``ap_variants``, MapTR's buffer-filtered headline first by default) come from one
+forward pass: the top-level keys are the first's, ``variants`` holds each one's.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from bevenv.eval.metrics.map_ap import MAP_AP_CLASSES, MapAPAccumulator
+from bevenv.eval.metrics.map_ap import AP_VARIANTS, MAP_AP_CLASSES, MapAPAccumulator
 from bevenv.types import VectorMap
 
 from .config import MapModelConfig
@@ -33,14 +35,17 @@ def gt_map(frame: dict, classes) -> VectorMap:
 
 @torch.no_grad()
 def evaluate_map(model: MapModel, cfg: MapModelConfig, frames: MapFrames, score_threshold: float = 0.0,
-                 max_frames: int | None = None, batch_size: int = 8, progress: bool = True) -> dict:
-    """Metrics dict: the accumulator's keys (``mAP``, ``AP_<class>``, ``AP_<class>@<t>``, ...),
-    ``num_frames``, ``num_gt``, ``num_pred`` and ``ms_per_frame`` (model forward time)."""
+                 max_frames: int | None = None, batch_size: int = 8, progress: bool = True,
+                 ap_variants: tuple[str, ...] = AP_VARIANTS[:1]) -> dict:
+    """Metrics dict: the accumulator's keys (``mAP``, ``AP_<class>``, ``AP_<class>@<t>``, ...) of
+    ``ap_variants[0]``, ``ap_variant`` (its name), ``variants`` (variant -> its keys, when
+    several), ``num_frames``, ``num_gt``, ``num_pred`` and ``ms_per_frame`` (model forward time)."""
     was_training = model.training
     model.eval()
     classes = tuple(cfg.classes)
-    acc = MapAPAccumulator(classes=classes)
-    acc3 = MapAPAccumulator(classes=MAP_AP_CLASSES) if set(classes) != set(int(c) for c in MAP_AP_CLASSES) else None
+    acc = MapAPAccumulator(classes=classes, variants=ap_variants)
+    acc3 = (MapAPAccumulator(classes=MAP_AP_CLASSES, variants=ap_variants)
+            if set(classes) != set(int(c) for c in MAP_AP_CLASSES) else None)
     order = [i for e in range(frames.num_episodes) for i in frames.episode_frames(e)]
     if max_frames is not None and max_frames < len(order):
         # evenly spread over the set, keeping each chosen episode's frames contiguous for temporal models
@@ -78,16 +83,33 @@ def evaluate_map(model: MapModel, cfg: MapModelConfig, frames: MapFrames, score_
                          gt_map(item, MAP_AP_CLASSES))
         bar.update(len(idx))
     bar.close()
-    metrics = acc.compute()
-    if acc3 is not None:
-        metrics["mAP_3class"] = acc3.compute()["mAP"]
+    by_variant = {}
+    for variant in acc.variants:
+        by_variant[variant] = acc.compute(variant)
+        if acc3 is not None:
+            by_variant[variant]["mAP_3class"] = acc3.compute(variant)["mAP"]
+    metrics = {**by_variant[acc.variants[0]], "ap_variant": acc.variants[0]}
+    if len(by_variant) > 1:
+        metrics["variants"] = by_variant
     metrics.update(num_frames=acc.num_frames, num_gt=acc.num_gt, num_pred=acc.num_pred,
                    ms_per_frame=1e3 * model_seconds / max(1, len(order)))
     model.train(was_training)
     return metrics
 
 
+_VARIANT_TITLES = {"maptr": "MapTR's AP (buffer-filtered pairs, absent classes count 0)",
+                   "all-pairs": "all-pairs AP (every pair scored, absent classes left out)"}
+
+
 def format_metrics(metrics: dict, classes) -> str:
+    """The AP table of each variant in ``metrics`` (as ``evaluate_map`` returns it)."""
+    variants = metrics.get("variants", {metrics.get("ap_variant", "maptr"): metrics})
+    tables = [f"{_VARIANT_TITLES[name]}:\n{_ap_table(values, classes)}" for name, values in variants.items()]
+    tables.append(f"{metrics['num_frames']} frames, {metrics['ms_per_frame']:.1f} ms/frame (model)")
+    return "\n".join(tables)
+
+
+def _ap_table(metrics: dict, classes) -> str:
     from bevenv.types import MapClass
 
     names = [MapClass(int(c)).name.lower() for c in classes]
@@ -99,5 +121,4 @@ def format_metrics(metrics: dict, classes) -> str:
         lines.append(f"{'@' + t:6s}{row}  {metrics.get(f'mAP@{t}', float('nan')):7.3f}")
     if "mAP_3class" in metrics:
         lines.append(f"mAP over divider/boundary/ped_crossing only: {metrics['mAP_3class']:.3f}")
-    lines.append(f"{metrics['num_frames']} frames, {metrics['ms_per_frame']:.1f} ms/frame (model)")
     return "\n".join(lines)
