@@ -12,11 +12,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from bevenv.eval.metrics.map_ap import AP_VARIANTS
-
 from .config import CONFIG_NAMES
-
-_AP_VARIANT_CHOICES = {**{v: (v,) for v in AP_VARIANTS}, "both": AP_VARIANTS}
 
 
 def _paths(text: str) -> list[str]:
@@ -85,7 +81,7 @@ def _cmd_eval(args) -> int:
     model, cfg, ckpt = model_from_checkpoint(args.checkpoint)
     frames = MapFrames(args.data, progress=not args.quiet)
     metrics = evaluate_map(model, cfg, frames, score_threshold=args.score_threshold, max_frames=args.max_frames,
-                           progress=not args.quiet, ap_variants=_AP_VARIANT_CHOICES[args.ap_variant])
+                           progress=not args.quiet, ap_variants=_ap_variants(args.ap_variant))
     print(f"{cfg.name}: {args.checkpoint} (step {ckpt.get('step', '?')}, {ckpt.get('train_seconds', 0) / 60:.1f} training minutes)")
     print(format_metrics(metrics, cfg.classes))
     if args.out:
@@ -95,6 +91,13 @@ def _cmd_eval(args) -> int:
         Path(args.out).write_text(json.dumps(record, indent=1, default=float))
         print(f"metrics written to {args.out}")
     return 0
+
+
+def _ap_variants(choice: str) -> tuple[str, ...]:
+    """``--ap-variant``'s value as the AP variants to keep: one, or all for ``both``."""
+    from bevenv.eval.metrics.map_ap import AP_VARIANTS
+
+    return AP_VARIANTS if choice == "both" else (choice,)
 
 
 def _cmd_bench(args) -> int:
@@ -134,6 +137,8 @@ def _cmd_figure(args) -> int:
 
 def add_commands(sub) -> None:
     """Register train-map, eval-map, bench-map, cache-features and bev-figure on an argparse sub-parser set."""
+    from bevenv.eval.metrics.map_ap import AP_VARIANTS
+
     names = ",".join(CONFIG_NAMES)
     tr = sub.add_parser("train-map", help="train a map-BEV model (MapTR / MapTRv2 / StreamMapNet style) on a generated dataset")
     tr.add_argument("--config", choices=CONFIG_NAMES, required=True)
@@ -172,7 +177,7 @@ def add_commands(sub) -> None:
     ev.add_argument("--score-threshold", type=float, default=0.0)
     ev.add_argument("--threads", type=int, default=2)
     ev.add_argument("--out", default=None, help="write the metrics as JSON here")
-    ev.add_argument("--ap-variant", choices=tuple(_AP_VARIANT_CHOICES), default="maptr",
+    ev.add_argument("--ap-variant", choices=(*AP_VARIANTS, "both"), default=AP_VARIANTS[0],
                     help="maptr: MapTR's headline AP (only pairs whose 2 m-radius buffers intersect are "
                          "scored; classes without GT count 0), the default; all-pairs: every pair scored, "
                          "classes without GT left out; both: the two from one forward pass")
