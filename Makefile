@@ -29,7 +29,7 @@ run: setup
 		--perception $(PERCEPTION) --seed $(TEST_SEED) --latency none,300 --episodes 2 --steps 100 --workers 2 --out runs/main/closed_loop
 
 # The tests run with the Ray extra too, so the Ray backend's tests run rather than skip
-# (about 10 s more on a fresh venv; the core install stays without Ray).
+# (22 s more on a fresh venv, measured; the core install stays without Ray).
 $(VENV)/.ray: $(VENV)/.installed
 	$(PY) -m pip install --quiet -e ".[test,ray]"
 	touch $@

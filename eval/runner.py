@@ -33,7 +33,7 @@ from ..wrappers import MAP_INPUTS, ForecastingModule, check_map_classes
 from .backend import Backend, Job, Progress, Resources, as_backend, local_file
 from .forecasting import PROTOCOLS, OpenLoopScorer, sample_means
 from .output import OutputLock
-from .provenance import component_fingerprint, producer, refuse_or_drop_stale
+from .provenance import component_fingerprint, file_sha256, producer, refuse_or_drop_stale
 from .summary import SummaryRow, summarize, write_summary
 
 RESULTS_FILE = "results.jsonl"
@@ -144,11 +144,12 @@ def load_perception(perception):
     """A Perception from a checkpoint path (cached per process, one torch thread) or as given."""
     if perception is None or not isinstance(perception, (str, Path)):
         return perception
-    key = local_file(perception)  # on a Ray worker: its copy, in a folder named by the bytes' hash
+    path = local_file(perception)  # on a Ray worker: its shipped copy
+    key = f"{path}@{file_sha256(path)}"  # a file replaced under the same name is loaded again
     if key not in _PERCEPTION_CACHE:
         from ..agents.perception.runtime import MapPerception
 
-        _PERCEPTION_CACHE[key] = MapPerception(key, threads=1)
+        _PERCEPTION_CACHE[key] = MapPerception(path, threads=1)
     return _PERCEPTION_CACHE[key]
 
 
