@@ -1,11 +1,14 @@
-"""``bevenv bench-map``: per-stage CPU latency of each map config at batch 1.
+"""``bevenv bench-map``: per-stage CPU latency of each map config at batch 1, reference vs fast.
 
 Each config runs ``warmup`` untimed and ``iters`` timed frames through the full inference
 path (backbone, PV2BEV with its temporal fusion and BEV neck, decoder) on the nuScenes rig
-at the config's image size, in ``torch.no_grad`` and eval mode; temporal configs carry their
-memory from frame to frame (steady state) with a small ego motion each frame. Reported:
-medians in milliseconds per stage and of the total, and the parameter count. Timings of the
-project's own 2-core CPU share it with other processes: compare rows of one run only.
+at the config's image size, in eval mode; temporal configs carry their memory from frame
+to frame (steady state) with a small ego motion each frame. Two encoders of the same
+weights alternate frame by frame on the same inputs: the reference forward
+(``MapModel.encode``) and the inference path (:class:`.fast.FastEncoder`), each with its
+own memory. Reported: medians in milliseconds per stage and of the total for both, their
+ratio, and the parameter count. Timings of the project's own 2-core CPU share it with
+other processes: only ratios of one run mean much.
 """
 
 from __future__ import annotations
@@ -21,43 +24,54 @@ from bevenv.camera import CameraRig
 from .backbone import images_to_tensor
 from .checkpoint import model_from_checkpoint
 from .config import get_config
+from .fast import FastEncoder
 from .model import MapModel
 from .temporal import align_memory
 
 STAGES = ("backbone", "pv2bev", "decoder")
+PATHS = ("reference", "fast")
 
 
 @torch.no_grad()
 def bench_model(model: MapModel, warmup: int = 5, iters: int = 20, seed: int = 0) -> dict:
     cfg = model.cfg
     model.eval()
+    encoders = {"reference": model, "fast": FastEncoder(model)}
     rig = CameraRig().with_size(cfg.image_size)
     rng = np.random.default_rng(seed)
     images = images_to_tensor(rng.integers(0, 256, (1, cfg.num_cameras, cfg.image_size[1], cfg.image_size[0], 3), dtype=np.uint8))
     intr = torch.as_tensor(rig.intrinsics()[: cfg.num_cameras][None])
     c2e = torch.as_tensor(rig.cam_to_ego()[: cfg.num_cameras][None])
-    times = {s: [] for s in STAGES + ("total",)}
-    memory_bev, memory_pose = None, None
+    times = {p: {s: [] for s in STAGES + ("total",)} for p in PATHS}
+    memory_bev = {p: None for p in PATHS}
+    memory_pose = None
     for i in range(warmup + iters):
         pose = np.array([0.0, -1.0 * i, -np.pi / 2])  # driving 1 m per frame
-        t0 = time.perf_counter()
-        timings: dict[str, float] = {}
-        memory = valid = None
-        if cfg.temporal_model and memory_bev is not None:
-            memory, valid = align_memory([memory_bev], [memory_pose], pose[None], model.grid)
-        out = model.encode(images, intr, c2e, memory, valid, timings=timings)
-        model.decode(out["bev"], timings=timings)
-        total = (time.perf_counter() - t0) * 1e3
-        if cfg.temporal_model:
-            memory_bev, memory_pose = out["bev"][0], pose
-        if i >= warmup:
-            for s in STAGES:
-                times[s].append(timings[s])
-            times["total"].append(total)
-    row = {f"{s}_ms": statistics.median(v) for s, v in times.items()}
+        for path in (PATHS if i % 2 == 0 else PATHS[::-1]):
+            t0 = time.perf_counter()
+            timings: dict[str, float] = {}
+            memory = valid = None
+            if cfg.temporal_model and memory_bev[path] is not None:
+                memory, valid = align_memory([memory_bev[path]], [memory_pose], pose[None], model.grid)
+            out = encoders[path].encode(images, intr, c2e, memory, valid, timings=timings)
+            model.decode(out["bev"], timings=timings)
+            total = (time.perf_counter() - t0) * 1e3
+            if cfg.temporal_model:
+                memory_bev[path] = out["bev"][0]
+            if i >= warmup:
+                for s in STAGES:
+                    times[path][s].append(timings[s])
+                times[path]["total"].append(total)
+        memory_pose = pose
+    row = {f"{p}_{s}_ms": statistics.median(v) for p in PATHS for s, v in times[p].items()}
     row.update(config=cfg.name, params=model.num_parameters(), bev=f"{cfg.bev_h}x{cfg.bev_w}x{cfg.channels}",
                image=f"{cfg.image_size[0]}x{cfg.image_size[1]}", iters=iters, threads=torch.get_num_threads())
+    row["encode_speedup"] = _encode_ms(row, "reference") / _encode_ms(row, "fast")
     return row
+
+
+def _encode_ms(row: dict, path: str) -> float:
+    return row[f"{path}_backbone_ms"] + row[f"{path}_pv2bev_ms"]
 
 
 def run_bench(configs, paper: bool = False, warmup: int = 5, iters: int = 20, threads: int = 2, checkpoints=None) -> list[dict]:
@@ -75,9 +89,14 @@ def run_bench(configs, paper: bool = False, warmup: int = 5, iters: int = 20, th
 
 
 def format_bench(rows: list[dict]) -> str:
-    head = f"{'config':14s} {'BEV':>12s} {'image':>9s} {'params':>8s} | {'backbone':>9s} {'pv2bev':>9s} {'decoder':>9s} {'total':>9s}  ms (median, batch 1)"
+    head = (f"{'config':14s} {'BEV':>12s} {'image':>9s} {'params':>8s} {'path':>10s} | {'backbone':>9s} {'pv2bev':>9s}"
+            f" {'decoder':>9s} {'total':>9s}  ms (median, batch 1)")
     lines = [head, "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['config']:14s} {r['bev']:>12s} {r['image']:>9s} {r['params'] / 1e6:7.2f}M | "
-                     f"{r['backbone_ms']:9.1f} {r['pv2bev_ms']:9.1f} {r['decoder_ms']:9.1f} {r['total_ms']:9.1f}")
+        for p in PATHS:
+            lead = f"{r['config']:14s} {r['bev']:>12s} {r['image']:>9s} {r['params'] / 1e6:7.2f}M" if p == PATHS[0] else " " * 46
+            lines.append(f"{lead} {p:>10s} | " + " ".join(f"{r[f'{p}_{s}_ms']:9.1f}" for s in STAGES + ("total",)))
+        ratios = " ".join(f"{r[f'reference_{s}_ms'] / r[f'fast_{s}_ms']:8.2f}x" for s in STAGES + ("total",))
+        lines.append(f"{'':46s} {'ratio':>10s} | {ratios}   encode (backbone + pv2bev): {r['encode_speedup']:.2f}x")
+    lines.append(f"threads {rows[0]['threads'] if rows else '-'}; reference = MapModel.encode, fast = FastEncoder, alternating frame by frame")
     return "\n".join(lines)

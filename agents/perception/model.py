@@ -95,18 +95,26 @@ class MapModel(nn.Module):
         """images (B, K, 3, H, W) float; intrinsics (B, K, 3, 3); cam_to_ego (B, K, 4, 4);
         memory (B, C, H, W) aligned previous BEV or None; memory_valid (B,) bool marks the
         items that have memory (None: all of them). Single-frame configs ignore memory.
-        Returns ``bev`` and, for LSS, ``depth_logits``."""
+        Returns ``bev`` and, for LSS, ``depth_logits``. The reference (training) forward:
+        :class:`.fast.FastEncoder` is its inference path."""
         b, k = images.shape[:2]
         with _Timer(timings, "backbone"):
             feats = self.backbone(images.flatten(0, 1))
             feats = feats.view(b, k, *feats.shape[1:])
+        return self.features_to_bev(feats, intrinsics, cam_to_ego, memory, memory_valid, timings)
+
+    def features_to_bev(self, feats: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
+                        memory: torch.Tensor | None = None, memory_valid: torch.Tensor | None = None,
+                        timings: dict | None = None, sparse: bool = False) -> dict[str, torch.Tensor]:
+        """Image features (B, K, Cf, fh, fw) -> BEV, as :meth:`encode`; ``sparse``: the
+        BEVFormer-style spatial cross-attention samples only the cameras that see a cell."""
         out: dict[str, torch.Tensor] = {}
         with _Timer(timings, "pv2bev"):
             if self.cfg.pv2bev == "lss":
                 bev, out["depth_logits"] = self.pv2bev(feats, intrinsics, cam_to_ego)
             else:
                 tsa = self.cfg.temporal == "tsa"
-                bev = self.pv2bev(feats, intrinsics, cam_to_ego, memory if tsa else None, memory_valid if tsa else None)
+                bev = self.pv2bev(feats, intrinsics, cam_to_ego, memory if tsa else None, memory_valid if tsa else None, sparse)
             bev = self.neck(bev)
             if self.stream is not None:
                 if memory is not None and memory_valid is not None:

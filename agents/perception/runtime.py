@@ -9,7 +9,9 @@ BEV, into the current ego frame with the pose change and fuse it; ``reset`` drop
 returns the BEV as numpy (C, H, W); ``decode`` runs the MapTR decoder on it and returns a
 :class:`bevenv.types.VectorMap` in metres in the ego frame, with scores and per-vertex
 Laplace scales, keeping elements scoring at least ``score_threshold``. ``last_timings``
-holds the milliseconds of the last call's stages: backbone, pv2bev, decode.
+holds the milliseconds of the last call's stages: backbone, pv2bev, decode. The encoder
+runs :class:`.fast.FastEncoder` (the reference forward's outputs to float rounding);
+``fast=False`` runs the reference forward itself.
 """
 
 from __future__ import annotations
@@ -25,16 +27,18 @@ from bevenv.types import CameraFrame, VectorMap
 from .backbone import images_to_tensor
 from .checkpoint import model_from_checkpoint
 from .data import resize_cameras
+from .fast import FastEncoder
 from .model import postprocess
 from .temporal import align_memory
 
 
 class MapPerception:
     def __init__(self, checkpoint: str | Path | dict, score_threshold: float = 0.4, threads: int | None = None,
-                 max_elements: int | None = None):
+                 max_elements: int | None = None, fast: bool = True):
         if threads is not None:
             torch.set_num_threads(max(1, threads))
         self.model, self.cfg, self.checkpoint = model_from_checkpoint(checkpoint)
+        self.encoder = FastEncoder(self.model) if fast else self.model
         self.name = self.cfg.name
         self.score_threshold = float(score_threshold)
         self.max_elements = max_elements
@@ -52,7 +56,7 @@ class MapPerception:
         self._memory, self._memory_pose = None, None
         self._bev_np = self._bev_t = None
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def encode(self, cameras: CameraFrame, ego_pose: np.ndarray) -> np.ndarray:
         if cameras.images.shape[0] != self.cfg.num_cameras:
             raise ValueError(f"{self.name} was trained on {self.cfg.num_cameras} cameras, got {cameras.images.shape[0]}")
@@ -62,7 +66,7 @@ class MapPerception:
         if self.cfg.temporal_model and self._memory is not None:
             memory, valid = align_memory([self._memory], [self._memory_pose], pose[None], self.model.grid)
         timings: dict[str, float] = {}
-        out = self.model.encode(images_to_tensor(images[None]), torch.as_tensor(intrinsics[None], dtype=torch.float32),
+        out = self.encoder.encode(images_to_tensor(images[None]), torch.as_tensor(intrinsics[None], dtype=torch.float32),
                                 torch.as_tensor(np.asarray(cameras.cam_to_ego)[None], dtype=torch.float32),
                                 memory, valid, timings=timings)
         bev = out["bev"]
@@ -73,7 +77,7 @@ class MapPerception:
         self.last_timings = {"backbone": timings.get("backbone", 0.0), "pv2bev": timings.get("pv2bev", 0.0), "decode": 0.0}
         return self._bev_np
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def decode(self, bev: np.ndarray) -> VectorMap:
         start = time.perf_counter()
         t = self._bev_t if bev is self._bev_np and self._bev_t is not None else torch.as_tensor(np.asarray(bev, np.float32))[None]

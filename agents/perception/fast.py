@@ -1,0 +1,59 @@
+"""The inference path of a map model: the same weights and outputs as ``MapModel.encode``, faster.
+
+:class:`FastEncoder` wraps a trained :class:`.model.MapModel` in eval mode and runs
+
+- the image backbone with every BatchNorm folded into the convolution before it (eval-mode
+  BatchNorm is an affine map per channel, so conv + BN is one conv with rescaled weights),
+  in channels-last memory format;
+- the BEVFormer-style spatial cross-attention sampling only the cameras that see each BEV
+  cell (:class:`.bevformer.SamplingPlan`), one ``grid_sample`` per layer;
+- everything under ``torch.inference_mode``.
+
+Outputs equal the reference forward's to float rounding (tested against it on every
+committed checkpoint). The folded backbone is a copy made at construction: a model whose
+weights change afterwards needs a new ``FastEncoder``.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+import torch.nn as nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+from .model import MapModel, _Timer
+
+
+def fold_batchnorm(module: nn.Module) -> nn.Module:
+    """A copy of ``module`` (eval mode) in which every ``Conv2d`` directly followed by a
+    ``BatchNorm2d`` inside an ``nn.Sequential`` is replaced by the fused conv, the BN by
+    ``Identity``."""
+    folded = copy.deepcopy(module).eval()
+    for seq in [m for m in folded.modules() if isinstance(m, nn.Sequential)]:
+        for i in range(len(seq) - 1):
+            if isinstance(seq[i], nn.Conv2d) and isinstance(seq[i + 1], nn.BatchNorm2d):
+                seq[i] = fuse_conv_bn_eval(seq[i], seq[i + 1])
+                seq[i + 1] = nn.Identity()
+    return folded
+
+
+class FastEncoder:
+    """``encode`` with :meth:`MapModel.encode`'s arguments and results, for inference."""
+
+    def __init__(self, model: MapModel):
+        if model.training:
+            raise ValueError("FastEncoder runs a model in eval mode; call model.eval() first")
+        self.model = model
+        self.cfg = model.cfg
+        self.backbone = fold_batchnorm(model.backbone).to(memory_format=torch.channels_last)
+
+    @torch.inference_mode()
+    def encode(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
+               memory: torch.Tensor | None = None, memory_valid: torch.Tensor | None = None,
+               timings: dict | None = None) -> dict[str, torch.Tensor]:
+        with _Timer(timings, "backbone"):
+            b, k = images.shape[:2]
+            feats = self.backbone(images.flatten(0, 1).contiguous(memory_format=torch.channels_last)).contiguous()
+            feats = feats.view(b, k, *feats.shape[1:])
+        return self.model.features_to_bev(feats, intrinsics, cam_to_ego, memory, memory_valid, timings, sparse=True)
