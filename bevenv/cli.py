@@ -16,10 +16,11 @@ def _scenario_list(text: str) -> list[str]:
 
 
 def _cmd_bench(args) -> int:
-    from .eval.bench_sim import format_sim_bench, run_sim_bench
+    from .eval.bench_sim import format_sim_bench, format_traffic_bench, run_sim_bench, run_traffic_bench
 
-    rows = run_sim_bench(args.scenarios, steps=args.steps, seed=args.seed)
-    print(format_sim_bench(rows))
+    print(format_sim_bench(run_sim_bench(args.scenarios, steps=args.steps, seed=args.seed)))
+    if args.vehicles:
+        print(format_traffic_bench(run_traffic_bench(args.vehicles, steps=args.steps, seed=args.seed)))
     return 0
 
 
@@ -144,6 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="ms per step: raw highway-env vs bevenv at two image sizes")
     bench.add_argument("--scenarios", type=_scenario_list, default=None, help=f"comma-separated, default all: {all_scenarios}")
     bench.add_argument("--steps", type=int, default=200)
+    bench.add_argument("--vehicles", type=lambda s: [int(v) for v in s.split(",") if v], default=[],
+                       help="also Highway with these vehicle counts against raw highway-env, e.g. 20,50,100")
     bench.add_argument("--seed", type=int, default=0)
     bench.set_defaults(func=_cmd_bench)
 

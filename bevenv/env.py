@@ -25,6 +25,7 @@ from gymnasium import spaces
 from . import frames
 from .camera import NUSCENES_CAMERAS, CameraRig, DEFAULT_IMAGE_SIZE
 from .gt_map import RoadGeometry
+from .neighbours import install as install_neighbour_index
 from .observation import agent_history, vector_map
 from .render import palette
 from .render.cameras import VEHICLE_HEIGHT, Boxes, CameraRenderer
@@ -90,6 +91,9 @@ class EnvConfig:
     # and datasets, where the ego should drive like the traffic around it).
     ego: str = "agent"
     substeps: int = 1  # simulation steps per 10 Hz step
+    # bevenv.neighbours: highway-env's neighbour search and collision checks vectorised, the
+    # same traffic (tested); False runs highway-env's own loops
+    neighbour_index: bool = True
     highway_config: dict = field(default_factory=dict)  # passed through to highway-env
 
     @classmethod
@@ -222,6 +226,8 @@ class BevEnv(gym.Env):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self._sim.reset(seed=seed, options=options)
+        if self.config.neighbour_index:
+            install_neighbour_index(self._sim.road)
         # Generated networks (Town) place their own crossings; stock ones use the scenario's.
         crossings = getattr(self._sim, "crossing_sites", self.scenario.crossings)
         self._geometry = RoadGeometry.from_network(self._sim.road.network, tuple(crossings))

@@ -2,7 +2,10 @@
 
 All envs of one scenario are reset with the same seed and stepped in lock-step with the
 same action, so they simulate the same traffic; each step is timed on its own and medians
-are compared, which keeps the ratio honest on a noisy, shared machine.
+are compared, which keeps the ratio honest on a noisy, shared machine. bevenv's step is the
+whole of it (simulation with the neighbour index of :mod:`bevenv.neighbours`, history, GT
+map, all cameras rendered); raw highway-env runs its own loops. :func:`run_traffic_bench`
+does the same on Highway as the traffic grows.
 """
 
 from __future__ import annotations
@@ -31,11 +34,13 @@ class SimBenchRow:
         return self.bevenv_ms[label] / self.raw_ms[label]
 
 
-def _lockstep(envs: dict, steps: int, seed: int) -> dict[str, tuple[float, float]]:
-    """Step envs side by side on the same traffic: median (step ms, render ms) per env."""
+def _lockstep(envs: dict, steps: int, seed: int) -> dict[str, tuple[float, float, float]]:
+    """Step envs side by side on the same traffic: median (step ms, render ms, sim ms) per env
+    (render and sim are NaN for raw highway-env, which has no such timings)."""
     action = idle_action(envs["raw"].action_space)
     times = {key: [] for key in envs}
     render = {key: [] for key in envs}
+    sim = {key: [] for key in envs}
     for env in envs.values():
         env.reset(seed=seed)
     episode = 0
@@ -46,12 +51,13 @@ def _lockstep(envs: dict, steps: int, seed: int) -> dict[str, tuple[float, float
             _, _, terminated, truncated, _ = env.step(action)
             times[key].append(time.perf_counter() - start)
             render[key].append(getattr(env, "last_timings", {}).get("render", np.nan))
+            sim[key].append(getattr(env, "last_timings", {}).get("sim", np.nan))
             done |= terminated or truncated
         if done:  # keep the envs in lock-step: all restart together
             episode += 1
             for env in envs.values():
                 env.reset(seed=seed + episode)
-    return {key: (float(np.median(times[key])) * 1e3, float(np.median(render[key]))) for key in envs}
+    return {key: (float(np.median(times[key])) * 1e3, float(np.median(render[key])), float(np.median(sim[key]))) for key in envs}
 
 
 def bench_scenario(name: str, steps: int, seed: int = 0, sizes: dict[str, tuple[int, int]] | None = None) -> SimBenchRow:
@@ -65,7 +71,7 @@ def bench_scenario(name: str, steps: int, seed: int = 0, sizes: dict[str, tuple[
             bev = BevEnv(name, image_size=size)
             raw = bev._make_simulator()  # the same highway-env config, bare
             med = _lockstep({"raw": raw, "bevenv": bev}, steps, seed)
-            raw_ms[label], (bev_ms[label], render_ms[label]) = med["raw"][0], med["bevenv"]
+            raw_ms[label], (bev_ms[label], render_ms[label], _) = med["raw"][0], med["bevenv"]
             bev.close()
     return SimBenchRow(scenario=name, raw_ms=raw_ms, bevenv_ms=bev_ms, render_ms=render_ms)
 
@@ -89,4 +95,48 @@ def format_sim_bench(rows: list[SimBenchRow]) -> str:
         )
     lines.append("medians of per-step times (ms); each bevenv size stepped in lock-step with a raw highway-env twin")
     lines.append("on the same traffic (raw ms shown for the default-size pair); render = all cameras, ms")
+    return "\n".join(lines)
+
+
+TRAFFIC_COUNTS = (20, 50, 100)
+
+
+@dataclass(frozen=True)
+class TrafficBenchRow:
+    vehicles: int
+    raw_ms: float  # raw highway-env step
+    bevenv_ms: float  # bevenv's whole step, cameras on
+    sim_ms: float  # of which the (indexed) simulation
+    render_ms: float
+
+    @property
+    def ratio(self) -> float:
+        return self.bevenv_ms / self.raw_ms
+
+    @property
+    def sim_ratio(self) -> float:
+        return self.sim_ms / self.raw_ms
+
+
+def run_traffic_bench(counts=TRAFFIC_COUNTS, steps: int = 100, seed: int = 0) -> list[TrafficBenchRow]:
+    """Highway with ``counts`` vehicles: bevenv (index on, default cameras) in lock-step with
+    raw highway-env on the same traffic."""
+    rows = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for n in tqdm(counts, desc="bench traffic", unit="count"):
+            bev = BevEnv("Highway", highway_config={"vehicles_count": int(n)})
+            med = _lockstep({"raw": bev._make_simulator(), "bevenv": bev}, steps, seed)
+            rows.append(TrafficBenchRow(int(n), med["raw"][0], med["bevenv"][0], med["bevenv"][2], med["bevenv"][1]))
+            bev.close()
+    return rows
+
+
+def format_traffic_bench(rows: list[TrafficBenchRow]) -> str:
+    (w, h) = DEFAULT_IMAGE_SIZE
+    head = f"{'vehicles':>8} {'raw ms':>8} | {'bevenv ' + f'{w}x{h}':>15} {'ratio':>7} | {'of which sim':>12} {'sim/raw':>8} {'render':>8}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r.vehicles:>8d} {r.raw_ms:>8.2f} | {r.bevenv_ms:>15.2f} {r.ratio:>6.2f}x | {r.sim_ms:>12.2f} {r.sim_ratio:>7.2f}x {r.render_ms:>8.2f}")
+    lines.append("Highway, medians of per-step times (ms); bevenv (neighbour index, cameras on) in lock-step with raw highway-env on the same traffic")
     return "\n".join(lines)
