@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import shlex
 import sys
-from pathlib import Path
+
+from bevenv.argtypes import comma_list
+from bevenv.argtypes import seed as seed_arg
 
 from .config import SETUPS
 
@@ -14,6 +16,7 @@ def _cmd_train(args) -> int:
     from dataclasses import replace
 
     from .config import HivtConfig
+    from ...perception.features import read_feature_manifest
     from .data import load_samples
     from .train import PredictorTrainOptions, export, train_predictor
 
@@ -26,7 +29,7 @@ def _cmd_train(args) -> int:
     opts = PredictorTrainOptions(steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
                                  seed=args.seed, threads=args.threads, max_minutes=args.max_minutes)
     command = "bevenv " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    perception = None if features is None else json.loads((Path(features) / "manifest.json").read_text())["config"]
+    perception = None if features is None else read_feature_manifest(features)["config"]
     summary = train_predictor(cfg, samples, args.out, opts, perception=perception, command=command, progress=not args.quiet)
     print(json.dumps(summary))
     if args.export and not summary["interrupted"]:
@@ -45,10 +48,6 @@ def _ints(text: str) -> list[int]:
     return [int(v) for v in text.split(",") if v.strip()]
 
 
-def _paths(text: str) -> list[str]:
-    return [v.strip() for v in text.split(",") if v.strip()]
-
-
 def add_commands(sub) -> None:
     tr = sub.add_parser("train-predictor", help="train the HiVT-style predictor for one map setup on a prediction dataset")
     tr.add_argument("--setup", choices=SETUPS, required=True)
@@ -61,7 +60,7 @@ def add_commands(sub) -> None:
     tr.add_argument("--weight-decay", type=float, default=1e-4)
     tr.add_argument("--embed-dim", type=int, default=64)
     tr.add_argument("--patch", type=int, nargs=2, default=(6, 3), metavar=("ROWS", "COLS"), help="bev setup: BEV cells per patch")
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--seed", type=seed_arg, default=0)
     tr.add_argument("--threads", type=int, default=1)
     tr.add_argument("--max-minutes", type=float, default=None)
     tr.add_argument("--export", default=None, help="also write a small weights-only (fp16) checkpoint here")
@@ -69,7 +68,7 @@ def add_commands(sub) -> None:
     tr.set_defaults(func=_cmd_train)
 
     fi = sub.add_parser("prediction-figure", help="the paper's prediction picture: BEV PCA, map, history, GT future, 6 modes")
-    fi.add_argument("--checkpoints", type=_paths, required=True, help="hivt checkpoints, one panel each")
+    fi.add_argument("--checkpoints", type=comma_list, required=True, help="hivt checkpoints, one panel each")
     fi.add_argument("--data", default="data/pred_test")
     fi.add_argument("--features", default="data/pred_test/features/maptr", help="the BEV background (and decoded maps)")
     fi.add_argument("--scenes", type=_ints, default=[0, 120, 300], help="indices among the scenes with scored agents")
