@@ -45,7 +45,7 @@ def _cmd_eval(args) -> int:
     result = evaluate(
         args.scenarios, args.predictors, episodes=args.episodes, seed=args.seed, steps=args.steps,
         workers=args.workers, out=args.out, progress=not args.quiet, env_kwargs={"ego": args.ego},
-        perception=args.perception, map_source=args.map_source, overwrite=args.overwrite,
+        perception=args.perception, map_source=args.map_source, overwrite=args.overwrite, batch_envs=args.batch_envs,
     )
     print(format_table(result.summary))
     print(f"results in {result.out_dir}/: results.jsonl, summary.json, summary.csv")
@@ -171,6 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=seed, default=0)
     ev.add_argument("--steps", type=int, default=200, help="step limit per episode")
     ev.add_argument("--workers", type=int, default=1, help="processes running whole episodes")
+    ev.add_argument("--batch-envs", type=int, default=1,
+                    help="open loop with --perception: run this many episodes side by side, the map model batched across them")
     ev.add_argument("--out", default="runs/eval", help="results.jsonl, summary.json, summary.csv go here")
     ev.add_argument("--ego", choices=["autopilot", "agent"], default="autopilot",
                     help="who drives the ego: highway-env's IDM/MOBIL (default) or the IDLE meta-action")

@@ -64,10 +64,12 @@ class EvalResult:
 
 
 # ---------------------------------------------------------------------- one episode
-def run_episode(task: EpisodeTask, predictors: Mapping[str, Predictor]) -> list[dict]:
-    """Roll one episode out, forecast with every predictor each step, score, make records."""
+def run_episode(task: EpisodeTask, predictors: Mapping[str, Predictor], perception=None) -> list[dict]:
+    """Roll one episode out, forecast with every predictor each step, score, make records.
+    ``perception``: a Perception object to use instead of loading ``task.perception``."""
     env = BevEnv(task.scenario, **task.env_kwargs)
-    module = ForecastingModule.for_env(env, predictors, load_perception(task.perception), task.map_source)
+    perception = load_perception(task.perception) if perception is None else perception
+    module = ForecastingModule.for_env(env, predictors, perception, task.map_source)
     scorer = OpenLoopScorer()
     action = idle_action(env.action_space)
     timings: dict[str, dict[str, list[float]]] = {name: {} for name in predictors}
@@ -284,8 +286,14 @@ def _run_in_worker(task: EpisodeTask) -> list[dict]:
     return run_episode(task, {name: _WORKER_PREDICTORS[name] for name in task.predictors})
 
 
-def _run_tasks(tasks: list[EpisodeTask], predictors: dict[str, Predictor], workers: int):
-    """Yield each task's records as it finishes: in-process, or over spawned workers."""
+def _run_tasks(tasks: list[EpisodeTask], predictors: dict[str, Predictor], workers: int, batch_envs: int = 1):
+    """Yield each task's records as it finishes: in-process, over spawned workers, or
+    ``batch_envs`` at a time with batched perception (:mod:`bevenv.eval.batched`)."""
+    if batch_envs > 1 and len(tasks) > 1 and tasks[0].perception is not None:
+        from .batched import run_tasks_batched
+
+        yield from run_tasks_batched(tasks, predictors, batch_envs)
+        return
     if workers == 1 or len(tasks) <= 1:
         for task in tasks:
             yield run_episode(task, {name: predictors[name] for name in task.predictors})
@@ -309,6 +317,7 @@ def evaluate(
     map_source: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    batch_envs: int = 1,
 ) -> EvalResult:
     """Run (or resume) an open-loop evaluation; write results.jsonl, summary.json and summary.csv.
 
@@ -319,10 +328,12 @@ def evaluate(
     ("perception", the default with one, or "gt") is the map they see, and records name
     them ``<name>@<perception>``. ``results.jsonl`` keeps every episode ever run into
     ``out``; the summary files cover this call's scenarios, predictors and seeds only.
-    ``overwrite`` replaces records of another producer under the same name.
+    ``overwrite`` replaces records of another producer under the same name. ``batch_envs``
+    > 1 (with ``perception``) runs that many episodes side by side in one process, the map
+    model batched across them (instead of ``workers``).
     """
     map_source = resolve_map_source(perception, map_source)
-    scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers, seed=seed)
+    scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers, seed=seed, batch_envs=batch_envs)
     specs = resolve_predictors(predictors)
     module = check_stack(specs, perception, map_source)  # every file read and checked before any work
     resolved = {stack_label(name, perception, map_source): p for name, p in specs.items()}
@@ -338,7 +349,7 @@ def evaluate(
                  for task in plan_tasks(scenarios, list(resolved), episodes, seed, steps, env_kwargs, done)]
         report_reuse(path, len(scenarios) * episodes * len(resolved) - sum(len(t.predictors) for t in tasks))
         with tqdm(total=len(tasks), desc="eval", unit="episode", disable=not progress) as bar:
-            for new in _run_tasks(tasks, resolved, workers):
+            for new in _run_tasks(tasks, resolved, workers, batch_envs):
                 new = [{**r, "producer": producers[r["predictor"]]} for r in new]
                 append_records(path, new)
                 records += new

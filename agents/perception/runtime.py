@@ -46,10 +46,7 @@ class MapPerception:
         self.score_threshold = float(score_threshold)
         self.max_elements = max_elements
         self.last_timings: dict[str, float] = {"backbone": 0.0, "pv2bev": 0.0, "decode": 0.0}
-        self._memory: torch.Tensor | None = None
-        self._memory_pose: np.ndarray | None = None
-        self._bev_np: np.ndarray | None = None
-        self._bev_t: torch.Tensor | None = None
+        self._memories: dict[int, tuple[torch.Tensor, np.ndarray]] = {}  # slot -> (last BEV, its pose)
 
     def fingerprint(self) -> dict:
         """The checkpoint behind the features (for result fingerprints)."""
@@ -58,38 +55,54 @@ class MapPerception:
 
     @property
     def has_memory(self) -> bool:
-        return self._memory is not None
+        return 0 in self._memories
 
     def reset(self) -> None:
-        self._memory, self._memory_pose = None, None
-        self._bev_np = self._bev_t = None
+        self._memories.clear()
+
+    def reset_slot(self, slot: int) -> None:
+        """Drop one slot's temporal memory (one environment of a batch starts an episode)."""
+        self._memories.pop(slot, None)
+
+    def encode(self, cameras: CameraFrame, ego_pose: np.ndarray) -> np.ndarray:
+        return self.encode_many([cameras], [ego_pose], [0])[0]
+
+    def decode(self, bev: np.ndarray) -> VectorMap:
+        return self.decode_many([bev])[0]
 
     @torch.inference_mode()
-    def encode(self, cameras: CameraFrame, ego_pose: np.ndarray) -> np.ndarray:
-        if cameras.images.shape[0] != self.cfg.num_cameras:
-            raise ValueError(f"{self.name} was trained on {self.cfg.num_cameras} cameras, got {cameras.images.shape[0]}")
-        images, intrinsics = resize_cameras(np.asarray(cameras.images), np.asarray(cameras.intrinsics), self.cfg.image_size)
-        pose = np.asarray(ego_pose, np.float64)
+    def encode_many(self, cameras: list[CameraFrame], ego_poses: list[np.ndarray], slots: list[int]) -> list[np.ndarray]:
+        """One batched encoder call for several environments; ``slots`` name whose temporal
+        memory each item reads and replaces (distinct, one per environment)."""
+        if len(set(slots)) != len(slots) or not (len(cameras) == len(ego_poses) == len(slots)):
+            raise ValueError(f"encode_many needs one camera frame and pose per distinct slot, got {len(cameras)}, {len(ego_poses)}, slots {slots}")
+        for frame in cameras:
+            if frame.images.shape[0] != self.cfg.num_cameras:
+                raise ValueError(f"{self.name} was trained on {self.cfg.num_cameras} cameras, got {frame.images.shape[0]}")
+        resized = [resize_cameras(np.asarray(c.images), np.asarray(c.intrinsics), self.cfg.image_size) for c in cameras]
+        poses = np.stack([np.asarray(p, np.float64) for p in ego_poses])
         memory = valid = None
-        if self.cfg.temporal_model and self._memory is not None:
-            memory, valid = align_memory([self._memory], [self._memory_pose], pose[None], self.model.grid)
+        if self.cfg.temporal_model:
+            prev = [self._memories.get(s) for s in slots]
+            memory, valid = align_memory([None if m is None else m[0] for m in prev], [None if m is None else m[1] for m in prev],
+                                         poses, self.model.grid)
         timings: dict[str, float] = {}
-        out = self.encoder.encode(images_to_tensor(images[None]), torch.as_tensor(intrinsics[None], dtype=torch.float32),
-                                torch.as_tensor(np.asarray(cameras.cam_to_ego)[None], dtype=torch.float32),
-                                memory, valid, timings=timings)
+        out = self.encoder.encode(images_to_tensor(np.stack([r[0] for r in resized])),
+                                  torch.as_tensor(np.stack([r[1] for r in resized]), dtype=torch.float32),
+                                  torch.as_tensor(np.stack([np.asarray(c.cam_to_ego) for c in cameras]), dtype=torch.float32),
+                                  memory, valid, timings=timings)
         bev = out["bev"]
         if self.cfg.temporal_model:
-            self._memory, self._memory_pose = bev[0], pose
-        self._bev_t = bev
-        self._bev_np = bev[0].numpy()
+            for i, slot in enumerate(slots):
+                self._memories[slot] = (bev[i], poses[i])
         self.last_timings = {"backbone": timings.get("backbone", 0.0), "pv2bev": timings.get("pv2bev", 0.0), "decode": 0.0}
-        return self._bev_np
+        return list(bev.numpy())
 
     @torch.inference_mode()
-    def decode(self, bev: np.ndarray) -> VectorMap:
+    def decode_many(self, bevs: list[np.ndarray]) -> list[VectorMap]:
+        """One batched decoder call: a VectorMap per (C, H, W) BEV."""
         start = time.perf_counter()
-        t = self._bev_t if bev is self._bev_np and self._bev_t is not None else torch.as_tensor(np.asarray(bev, np.float32))[None]
-        out = self.model.decode(t)[-1]
-        vmap = postprocess(out, self.cfg, self.score_threshold, self.max_elements)[0]
+        out = self.model.decode(torch.as_tensor(np.stack([np.asarray(b, np.float32) for b in bevs])))[-1]
+        maps = postprocess(out, self.cfg, self.score_threshold, self.max_elements)
         self.last_timings["decode"] = (time.perf_counter() - start) * 1e3
-        return vmap
+        return maps
