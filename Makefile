@@ -39,9 +39,15 @@ data/pred_test/manifest.json: | setup
 data/pred_train/manifest.json: | setup
 	$(BEVENV) generate --scenarios Roundabout,Intersection,Town --episodes 30 --split train --steps 100 --stride 1 --out data/pred_train
 
+# Every timing is a ratio measured side by side in one run, one torch thread per model:
+# encoder per stage (reference vs fast), the simulator (raw highway-env vs bevenv, 20/50/100
+# vehicles), the default stack's closed-loop step and eval throughput (1 vs 4 envs), the
+# runtime claim (decode vs direct path, fast encoder).
 bench: setup data/pred_test/manifest.json
-	$(BEVENV) bench --steps 200
-	$(BEVENV) bench-stack --map-checkpoints checkpoints/maptr.pt,checkpoints/maptrv2.pt,checkpoints/maptrv2-cl.pt,checkpoints/streammapnet.pt
+	OMP_NUM_THREADS=1 $(BEVENV) bench-map --checkpoints checkpoints/maptr.pt,checkpoints/maptrv2.pt,checkpoints/maptrv2-cl.pt,checkpoints/streammapnet.pt --threads 1
+	OMP_NUM_THREADS=1 $(BEVENV) bench --steps 200 --vehicles 20,50,100
+	OMP_NUM_THREADS=1 $(BEVENV) bench-loop --perception $(PERCEPTION) --predictor $(STACK)
+	OMP_NUM_THREADS=1 $(BEVENV) bench-stack --map-checkpoints checkpoints/maptr.pt,checkpoints/maptrv2.pt,checkpoints/maptrv2-cl.pt,checkpoints/streammapnet.pt
 
 # The paper's table: every map model's features, then every run (about 1.5 h on 2 cores).
 table: setup data/pred_test/manifest.json data/pred_train/manifest.json

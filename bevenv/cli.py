@@ -75,6 +75,20 @@ def _cmd_bench_stack(args) -> int:
     return 0
 
 
+def _cmd_bench_loop(args) -> int:
+    from .atomic import check_writable, write_json_atomic
+    from .eval.bench_loop import format_step_bench, format_throughput_bench, run_step_bench, run_throughput_bench
+
+    check_writable(args.out)
+    step = run_step_bench(args.perception, args.predictor, episodes=args.episodes, steps=args.steps, seed=args.seed)
+    print(format_step_bench(step))
+    throughput = run_throughput_bench(args.perception, episodes=args.eval_episodes, steps=args.steps,
+                                      batch_envs=args.batch_envs, seed=args.seed)
+    print(format_throughput_bench(throughput))
+    write_json_atomic(args.out, {"step": step, "throughput": throughput})
+    return 0
+
+
 def _cmd_paper_table(args) -> int:
     from .eval.prediction_table import TablePlan, build, command_line, format_table, run_reference, write_markdown
 
@@ -205,6 +219,17 @@ def build_parser() -> argparse.ArgumentParser:
     stack.add_argument("--figure", default="docs/figures/runtime.png", help="the runtime-scaling figure")
     stack.add_argument("--quiet", action="store_true")
     stack.set_defaults(func=_cmd_bench_stack)
+
+    loop = sub.add_parser("bench-loop", help="the default stack's closed-loop step (reference vs fast encoder) and eval throughput (1 vs N envs)")
+    loop.add_argument("--perception", default="checkpoints/streammapnet.pt")
+    loop.add_argument("--predictor", default="hivt")
+    loop.add_argument("--episodes", type=int, default=4, help="closed-loop episodes per encoder")
+    loop.add_argument("--steps", type=int, default=60)
+    loop.add_argument("--eval-episodes", type=int, default=8, help="open-loop episodes per throughput run")
+    loop.add_argument("--batch-envs", type=int, default=4)
+    loop.add_argument("--seed", type=seed, default=2_000_000, help="held-out (test-split) episode seeds")
+    loop.add_argument("--out", default="runs/bench_loop.json")
+    loop.set_defaults(func=_cmd_bench_loop)
 
     table = sub.add_parser("paper-table", help="the paper's table: train and score every map model x map setup (resumable)")
     table.add_argument("--train", default="data/pred_train", help="prediction training split (with features/<config>/)")
