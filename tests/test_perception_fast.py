@@ -96,3 +96,15 @@ def test_chunk_size():
     assert chunk_size(np.array([700, 1000, 2000])) == 700
     assert chunk_size(np.array([100, 2000])) == 500
     assert chunk_size(np.array([0, 0])) == 1
+
+
+def test_bfloat16_backbone_is_close_but_not_float_tolerance():
+    """The opt-in precision: within 5 % of the BEV's scale, and really reduced (not float32)."""
+    model, cfg, _ = model_from_checkpoint(CHECKPOINTS / "streammapnet.pt")
+    images, intr, c2e = _inputs(cfg, 1)
+    ref = FastEncoder(model).encode(images, intr, c2e)["bev"]
+    out = FastEncoder(model, precision="bfloat16").encode(images, intr, c2e)["bev"]
+    err = (out - ref).abs().max().item() / ref.abs().max().item()
+    assert out.dtype == torch.float32 and 1e-5 < err < 0.05
+    with pytest.raises(ValueError, match="precision"):
+        FastEncoder(model, precision="float16")

@@ -159,6 +159,6 @@ def test_bench_reports_every_stage():
     from bevenv.agents.perception.bench import bench_model, format_bench
 
     row = bench_model(MapModel(tiny("maptr")), warmup=1, iters=2)
-    assert all(row[f"{p}_{s}_ms"] > 0 for p in ("reference", "fast") for s in ("backbone", "pv2bev", "decoder", "total"))
-    assert row["encode_speedup"] > 0
+    assert all(row[f"{p}_{s}_ms"] > 0 for p in ("reference", "fast", "fast-bf16") for s in ("backbone", "pv2bev", "decoder", "total"))
+    assert row["fast_encode_speedup"] > 0 and row["reference_rel_error"] == 0.0 and row["fast_rel_error"] < 1e-4
     assert "maptr" in format_bench([row]) and "ratio" in format_bench([row])

@@ -7,7 +7,8 @@ to frame (steady state) with a small ego motion each frame. Two encoders of the 
 weights alternate frame by frame on the same inputs: the reference forward
 (``MapModel.encode``) and the inference path (:class:`.fast.FastEncoder`), each with its
 own memory. Reported: medians in milliseconds per stage and of the total for both, their
-ratio, and the parameter count. Timings of the project's own 2-core CPU share it with
+ratio, the largest BEV difference from the reference (relative to its scale), and the
+parameter count. A third encoder, ``FastEncoder(precision="bfloat16")``, is timed too. Timings of the project's own 2-core CPU share it with
 other processes: only ratios of one run mean much.
 """
 
@@ -29,14 +30,14 @@ from .model import MapModel
 from .temporal import align_memory
 
 STAGES = ("backbone", "pv2bev", "decoder")
-PATHS = ("reference", "fast")
+PATHS = ("reference", "fast", "fast-bf16")
 
 
 @torch.no_grad()
 def bench_model(model: MapModel, warmup: int = 5, iters: int = 20, seed: int = 0) -> dict:
     cfg = model.cfg
     model.eval()
-    encoders = {"reference": model, "fast": FastEncoder(model)}
+    encoders = {"reference": model, "fast": FastEncoder(model), "fast-bf16": FastEncoder(model, "bfloat16")}
     rig = CameraRig().with_size(cfg.image_size)
     rng = np.random.default_rng(seed)
     images = images_to_tensor(rng.integers(0, 256, (1, cfg.num_cameras, cfg.image_size[1], cfg.image_size[0], 3), dtype=np.uint8))
@@ -45,8 +46,10 @@ def bench_model(model: MapModel, warmup: int = 5, iters: int = 20, seed: int = 0
     times = {p: {s: [] for s in STAGES + ("total",)} for p in PATHS}
     memory_bev = {p: None for p in PATHS}
     memory_pose = None
+    error = {p: 0.0 for p in PATHS}  # largest |BEV - reference BEV| / max |reference BEV| over the frames
     for i in range(warmup + iters):
         pose = np.array([0.0, -1.0 * i, -np.pi / 2])  # driving 1 m per frame
+        bevs = {}
         for path in (PATHS if i % 2 == 0 else PATHS[::-1]):
             t0 = time.perf_counter()
             timings: dict[str, float] = {}
@@ -56,6 +59,7 @@ def bench_model(model: MapModel, warmup: int = 5, iters: int = 20, seed: int = 0
             out = encoders[path].encode(images, intr, c2e, memory, valid, timings=timings)
             model.decode(out["bev"], timings=timings)
             total = (time.perf_counter() - t0) * 1e3
+            bevs[path] = out["bev"]
             if cfg.temporal_model:
                 memory_bev[path] = out["bev"][0]
             if i >= warmup:
@@ -63,10 +67,15 @@ def bench_model(model: MapModel, warmup: int = 5, iters: int = 20, seed: int = 0
                     times[path][s].append(timings[s])
                 times[path]["total"].append(total)
         memory_pose = pose
+        scale = bevs["reference"].abs().max().item()
+        for p in PATHS:
+            error[p] = max(error[p], (bevs[p] - bevs["reference"]).abs().max().item() / scale)
     row = {f"{p}_{s}_ms": statistics.median(v) for p in PATHS for s, v in times[p].items()}
+    row.update({f"{p}_rel_error": error[p] for p in PATHS})
     row.update(config=cfg.name, params=model.num_parameters(), bev=f"{cfg.bev_h}x{cfg.bev_w}x{cfg.channels}",
                image=f"{cfg.image_size[0]}x{cfg.image_size[1]}", iters=iters, threads=torch.get_num_threads())
-    row["encode_speedup"] = _encode_ms(row, "reference") / _encode_ms(row, "fast")
+    for p in PATHS[1:]:
+        row[f"{p}_encode_speedup"] = _encode_ms(row, "reference") / _encode_ms(row, p)
     return row
 
 
@@ -96,7 +105,10 @@ def format_bench(rows: list[dict]) -> str:
         for p in PATHS:
             lead = f"{r['config']:14s} {r['bev']:>12s} {r['image']:>9s} {r['params'] / 1e6:7.2f}M" if p == PATHS[0] else " " * 46
             lines.append(f"{lead} {p:>10s} | " + " ".join(f"{r[f'{p}_{s}_ms']:9.1f}" for s in STAGES + ("total",)))
-        ratios = " ".join(f"{r[f'reference_{s}_ms'] / r[f'fast_{s}_ms']:8.2f}x" for s in STAGES + ("total",))
-        lines.append(f"{'':46s} {'ratio':>10s} | {ratios}   encode (backbone + pv2bev): {r['encode_speedup']:.2f}x")
-    lines.append(f"threads {rows[0]['threads'] if rows else '-'}; reference = MapModel.encode, fast = FastEncoder, alternating frame by frame")
+        for p in PATHS[1:]:
+            ratios = " ".join(f"{r[f'reference_{s}_ms'] / r[f'{p}_{s}_ms']:8.2f}x" for s in STAGES + ("total",))
+            lines.append(f"{'':46s} {'ratio ' + ('fp32' if p == 'fast' else 'bf16'):>10s} | {ratios}   encode {r[f'{p}_encode_speedup']:.2f}x,"
+                         f" BEV error {r[f'{p}_rel_error']:.1e} of its scale")
+    lines.append(f"threads {rows[0]['threads'] if rows else '-'}; reference = MapModel.encode, fast = FastEncoder (float32;"
+                 " bf16: its backbone in bfloat16), the three alternating frame by frame on the same inputs")
     return "\n".join(lines)

@@ -12,6 +12,11 @@
 Outputs equal the reference forward's to float rounding (tested against it on every
 committed checkpoint). The folded backbone is a copy made at construction: a model whose
 weights change afterwards needs a new ``FastEncoder``.
+
+``precision="bfloat16"`` (opt-in) also runs the image backbone (most of the encoder's
+multiply-adds) under CPU autocast to bfloat16, which this machine's AMX units multiply
+about 3x faster; that is *not* float tolerance (the BEV moves by about 1 % of its scale),
+so it is off by default and its error is measured next to its speed by ``bevenv bench-map``.
 """
 
 from __future__ import annotations
@@ -38,14 +43,20 @@ def fold_batchnorm(module: nn.Module) -> nn.Module:
     return folded
 
 
+PRECISIONS = ("float32", "bfloat16")
+
+
 class FastEncoder:
     """``encode`` with :meth:`MapModel.encode`'s arguments and results, for inference."""
 
-    def __init__(self, model: MapModel):
+    def __init__(self, model: MapModel, precision: str = "float32"):
         if model.training:
             raise ValueError("FastEncoder runs a model in eval mode; call model.eval() first")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
         self.model = model
         self.cfg = model.cfg
+        self.precision = precision
         self.backbone = fold_batchnorm(model.backbone).to(memory_format=torch.channels_last)
 
     @torch.inference_mode()
@@ -54,6 +65,8 @@ class FastEncoder:
                timings: dict | None = None) -> dict[str, torch.Tensor]:
         with _Timer(timings, "backbone"):
             b, k = images.shape[:2]
-            feats = self.backbone(images.flatten(0, 1).contiguous(memory_format=torch.channels_last)).contiguous()
-            feats = feats.view(b, k, *feats.shape[1:])
+            x = images.flatten(0, 1).contiguous(memory_format=torch.channels_last)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+                feats = self.backbone(x)
+            feats = feats.float().contiguous().view(b, k, *feats.shape[1:])
         return self.model.features_to_bev(feats, intrinsics, cam_to_ego, memory, memory_valid, timings, sparse=True)

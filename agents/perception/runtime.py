@@ -10,8 +10,8 @@ returns the BEV as numpy (C, H, W); ``decode`` runs the MapTR decoder on it and 
 :class:`bevenv.types.VectorMap` in metres in the ego frame, with scores and per-vertex
 Laplace scales, keeping elements scoring at least ``score_threshold``. ``last_timings``
 holds the milliseconds of the last call's stages: backbone, pv2bev, decode. The encoder
-runs :class:`.fast.FastEncoder` (the reference forward's outputs to float rounding);
-``fast=False`` runs the reference forward itself.
+runs :class:`.fast.FastEncoder` (the reference forward's outputs to float rounding;
+``precision="bfloat16"`` trades that for speed); ``fast=False`` runs the reference forward.
 """
 
 from __future__ import annotations
@@ -35,11 +35,11 @@ from .temporal import align_memory
 
 class MapPerception:
     def __init__(self, checkpoint: str | Path | dict, score_threshold: float = 0.4, threads: int | None = None,
-                 max_elements: int | None = None, fast: bool = True):
+                 max_elements: int | None = None, fast: bool = True, precision: str = "float32"):
         if threads is not None:
             torch.set_num_threads(max(1, threads))
         self.model, self.cfg, self.checkpoint = model_from_checkpoint(checkpoint)
-        self.encoder = FastEncoder(self.model) if fast else self.model
+        self.encoder = FastEncoder(self.model, precision) if fast else self.model
         self.name = self.cfg.name
         self.map_classes = tuple(self.cfg.classes)  # what the decoder can produce
         self._source = checkpoint
@@ -50,7 +50,9 @@ class MapPerception:
 
     def fingerprint(self) -> dict:
         """The checkpoint behind the features (for result fingerprints)."""
+        precision = getattr(self.encoder, "precision", "float32")  # float32 results are the reference's to rounding
         return {"score_threshold": self.score_threshold, "max_elements": self.max_elements,
+                **({"precision": precision} if precision != "float32" else {}),
                 **checkpoint_fingerprint(self._source, self.checkpoint)}
 
     @property
