@@ -162,3 +162,11 @@ def test_bench_reports_every_stage():
     assert all(row[f"{p}_{s}_ms"] > 0 for p in ("reference", "fast", "fast-bf16") for s in ("backbone", "pv2bev", "decoder", "total"))
     assert row["fast_encode_speedup"] > 0 and row["reference_rel_error"] == 0.0 and row["fast_rel_error"] < 1e-4
     assert "maptr" in format_bench([row]) and "ratio" in format_bench([row])
+
+
+def test_bench_ablation_times_every_step():
+    from bevenv.agents.perception.bench import ABLATION, bench_ablation, format_ablation
+
+    row = bench_ablation(MapModel(tiny("streammapnet")), warmup=1, iters=2)
+    assert set(row["encode_ms"]) == set(ABLATION) and all(v > 0 for v in row["encode_ms"].values())
+    assert "step" in format_ablation([row])

@@ -26,7 +26,7 @@ from .backbone import images_to_tensor
 from .checkpoint import model_from_checkpoint
 from .config import get_config
 from .fast import FastEncoder
-from .model import MapModel
+from .model import MapModel, _Timer
 from .temporal import align_memory
 
 STAGES = ("backbone", "pv2bev", "decoder")
@@ -83,17 +83,19 @@ def _encode_ms(row: dict, path: str) -> float:
     return row[f"{path}_backbone_ms"] + row[f"{path}_pv2bev_ms"]
 
 
-def run_bench(configs, paper: bool = False, warmup: int = 5, iters: int = 20, threads: int = 2, checkpoints=None) -> list[dict]:
+def run_bench(configs, paper: bool = False, warmup: int = 5, iters: int = 20, threads: int = 2, checkpoints=None,
+              ablation: bool = False) -> list[dict]:
     torch.set_num_threads(max(1, threads))
+    bench = bench_ablation if ablation else bench_model
     rows = []
     if checkpoints:
         for path in checkpoints:
             model, _, _ = model_from_checkpoint(path)
-            rows.append({**bench_model(model, warmup, iters), "checkpoint": str(path)})
+            rows.append({**bench(model, warmup, iters), "checkpoint": str(path)})
         return rows
     for name in configs:
         torch.manual_seed(0)
-        rows.append(bench_model(MapModel(get_config(name, paper=paper)), warmup, iters))
+        rows.append(bench(MapModel(get_config(name, paper=paper)), warmup, iters))
     return rows
 
 
@@ -111,4 +113,63 @@ def format_bench(rows: list[dict]) -> str:
                          f" BEV error {r[f'{p}_rel_error']:.1e} of its scale")
     lines.append(f"threads {rows[0]['threads'] if rows else '-'}; reference = MapModel.encode, fast = FastEncoder (float32;"
                  " bf16: its backbone in bfloat16), the three alternating frame by frame on the same inputs")
+    return "\n".join(lines)
+
+
+class _FoldedBackboneOnly(FastEncoder):
+    """The ablation's middle step: the fast backbone, then the reference (dense) PV2BEV."""
+
+    @torch.inference_mode()
+    def encode(self, images, intrinsics, cam_to_ego, memory=None, memory_valid=None, timings=None):
+        with _Timer(timings, "backbone"):
+            b, k = images.shape[:2]
+            feats = self.backbone(images.flatten(0, 1).contiguous(memory_format=torch.channels_last)).contiguous()
+            feats = feats.view(b, k, *feats.shape[1:])
+        return self.model.features_to_bev(feats, intrinsics, cam_to_ego, memory, memory_valid, timings)
+
+
+class _InferenceMode:
+    def __init__(self, model: MapModel):
+        self.model = model
+
+    @torch.inference_mode()
+    def encode(self, *args, **kwargs):
+        return self.model.encode(*args, **kwargs)
+
+
+ABLATION = ("reference", "+inference_mode", "+folded BN, channels-last", "+sparse SCA, short softmax", "bf16 backbone")
+
+
+@torch.no_grad()
+def bench_ablation(model: MapModel, warmup: int = 5, iters: int = 20, seed: int = 0) -> dict:
+    """Encode ms (median, batch 1) of each cumulative step of the fast path, all alternating
+    frame by frame on the same inputs (no temporal memory: every frame a first frame)."""
+    cfg = model.cfg
+    model.eval()
+    steps = dict(zip(ABLATION, (model, _InferenceMode(model), _FoldedBackboneOnly(model), FastEncoder(model),
+                                FastEncoder(model, "bfloat16"))))
+    rig = CameraRig().with_size(cfg.image_size)
+    rng = np.random.default_rng(seed)
+    images = images_to_tensor(rng.integers(0, 256, (1, cfg.num_cameras, cfg.image_size[1], cfg.image_size[0], 3), dtype=np.uint8))
+    intr = torch.as_tensor(rig.intrinsics()[: cfg.num_cameras][None])
+    c2e = torch.as_tensor(rig.cam_to_ego()[: cfg.num_cameras][None])
+    times = {name: [] for name in ABLATION}
+    for i in range(warmup + iters):
+        for name in (ABLATION if i % 2 == 0 else ABLATION[::-1]):
+            t0 = time.perf_counter()
+            steps[name].encode(images, intr, c2e)
+            if i >= warmup:
+                times[name].append((time.perf_counter() - t0) * 1e3)
+    return {"config": cfg.name, "encode_ms": {name: statistics.median(v) for name, v in times.items()}}
+
+
+def format_ablation(rows: list[dict]) -> str:
+    lines = [f"{'config':14s} " + " | ".join(f"{n:>27s}" for n in ABLATION), "-" * (15 + 30 * len(ABLATION))]
+    for r in rows:
+        ms = r["encode_ms"]
+        cells = [f"{ms[n]:8.1f} ms {ms['reference'] / ms[n]:5.2f}x {ms[prev] / ms[n]:5.2f}x step"
+                 for prev, n in zip((ABLATION[0],) + ABLATION[:-1], ABLATION)]
+        lines.append(f"{r['config']:14s} " + " | ".join(f"{c:>27s}" for c in cells))
+    lines.append("encode (backbone + pv2bev) medians, batch 1; x: vs reference, then vs the step before"
+                 " (bf16: vs the float32 fast path)")
     return "\n".join(lines)

@@ -95,13 +95,13 @@ def _cmd_eval(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from .bench import format_bench, run_bench
+    from .bench import format_ablation, format_bench, run_bench
 
     if args.out:
         check_writable(args.out)
     rows = run_bench(args.configs, paper=args.paper, warmup=args.warmup, iters=args.iters, threads=args.threads,
-                     checkpoints=args.checkpoints)
-    print(format_bench(rows))
+                     checkpoints=args.checkpoints, ablation=args.ablation)
+    print(format_ablation(rows) if args.ablation else format_bench(rows))
     if args.out:
         write_json_atomic(args.out, rows)
     return 0
@@ -180,6 +180,7 @@ def add_commands(sub) -> None:
     be.add_argument("--warmup", type=int, default=5)
     be.add_argument("--iters", type=int, default=20)
     be.add_argument("--threads", type=int, default=2)
+    be.add_argument("--ablation", action="store_true", help="instead: the encoder after each cumulative step of the fast path")
     be.add_argument("--out", default=None, help="write the rows as JSON here")
     be.set_defaults(func=_cmd_bench)
 
