@@ -73,9 +73,9 @@ class DeformableBevAttention(nn.Module):
         off = self.offsets(q).reshape(b, m, hd, p, 2) * q.new_tensor([2.0 / w, 2.0 / h])
         wts = self.weights(q).reshape(b, m, hd, p).softmax(-1)
         grid = (ref * 2.0 - 1.0)[:, :, None, None, :] + off  # (B, M, hd, P, 2)
-        grid = grid.permute(0, 2, 1, 3, 4).reshape(b * hd, m, p, 2)
+        grid = grid.permute(0, 2, 1, 3, 4).reshape(b * hd, 1, m * p, 2)  # one row: CPU grid_sample is slow on few columns
         v = value.reshape(b * hd, c // hd, h, w)
-        sampled = F.grid_sample(v, grid, mode="bilinear", padding_mode="zeros", align_corners=False)  # (B hd, C/hd, M, P)
+        sampled = F.grid_sample(v, grid, mode="bilinear", padding_mode="zeros", align_corners=False)  # (B hd, C/hd, 1, M P)
         sampled = sampled.reshape(b, hd, c // hd, m, p)
         agg = (sampled * wts.permute(0, 2, 1, 3)[:, :, None]).sum(-1)  # (B, hd, C/hd, M)
         return self.out(agg.reshape(b, c, m).transpose(1, 2))
