@@ -31,22 +31,35 @@ def run_step_bench(perception: str, predictor: str = "hivt", planner: str = "for
     from ..agents.planners import LatencyBuffer, make_planner
     from ..env import BevEnv
     from ..predictor import make_predictor
+    from ..observation import camera_frame
     from ..wrappers import ForecastingModule
     from .closed_loop import closed_loop_rollout
 
     torch.set_num_threads(max(1, threads))
-    stacks = {p: MapPerception(perception, fast=p == "fast") for p in PATHS}
-    stage_ms: dict[str, dict[str, list[float]]] = {p: {} for p in PATHS}  # per-episode medians
+    driver = MapPerception(perception)  # the fast stack drives
+    encoders = {p: MapPerception(perception, fast=p == "fast") for p in PATHS}  # re-encode each observation, paired
+    episode_ms: dict[str, list[float]] = {}  # per-episode medians of the driving stack's stages
+    encode_ms: dict[str, list[float]] = {p: [] for p in PATHS}
+
+    def time_encoders(view) -> None:
+        cams, pose = camera_frame(view.obs, env.rig.names), view.obs["ego_pose"]
+        for p in (PATHS if view.step % 2 == 0 else PATHS[::-1]):
+            start = time.perf_counter()
+            encoders[p].encode(cams, pose)
+            encode_ms[p].append((time.perf_counter() - start) * 1e3)
+
     for i in range(episodes):
-        for path in (PATHS if i % 2 == 0 else PATHS[::-1]):
-            plan = make_planner(planner)
-            env = BevEnv(scenario, ego="agent")
-            module = ForecastingModule.for_env(env, {predictor: make_predictor(predictor)}, stacks[path], "perception")
-            _, book = closed_loop_rollout(env, plan, module, predictor, LatencyBuffer("none"), seed + i, steps)
-            env.close()
-            for stage, ms in book["timings_ms"].items():
-                stage_ms[path].setdefault(stage, []).append(ms)
-    med = {p: {s: statistics.median(stage_ms[p][s]) if stage_ms[p].get(s) else 0.0 for s in LOOP_STAGES} for p in PATHS}
+        env = BevEnv(scenario, ego="agent")
+        module = ForecastingModule.for_env(env, {predictor: make_predictor(predictor)}, driver, "perception")
+        for enc in encoders.values():
+            enc.reset()
+        _, book = closed_loop_rollout(env, make_planner(planner), module, predictor, LatencyBuffer("none"), seed + i, steps,
+                                      on_step=time_encoders)
+        env.close()
+        for stage, ms in book["timings_ms"].items():
+            episode_ms.setdefault(stage, []).append(ms)
+    shared = {s: statistics.median(episode_ms[s]) if episode_ms.get(s) else 0.0 for s in LOOP_STAGES}
+    med = {p: {**shared, "encode": statistics.median(encode_ms[p])} for p in PATHS}
     for p in PATHS:
         med[p]["step"] = sum(med[p][s] for s in LOOP_STAGES)
     return {"perception": perception, "predictor": predictor, "planner": planner, "scenario": scenario,
