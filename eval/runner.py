@@ -334,6 +334,9 @@ def evaluate(
     """
     map_source = resolve_map_source(perception, map_source)
     scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers, seed=seed, batch_envs=batch_envs)
+    if batch_envs > 1 and (perception is None or workers > 1):
+        raise ValueError(f"batch_envs={batch_envs} batches the perception model across episodes of one process: "
+                         f"it needs a perception checkpoint and workers=1 (got perception={perception!r}, workers={workers})")
     specs = resolve_predictors(predictors)
     module = check_stack(specs, perception, map_source)  # every file read and checked before any work
     resolved = {stack_label(name, perception, map_source): p for name, p in specs.items()}

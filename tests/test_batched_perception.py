@@ -107,3 +107,11 @@ def test_batched_evaluation_gives_the_same_records(tmp_path):
     a = {key(r): json.dumps(r["metrics"], sort_keys=True) for r in one.records}
     b = {key(r): json.dumps(r["metrics"], sort_keys=True) for r in two.records}
     assert len(a) == 2 * 2 * len({r["protocol"] for r in one.records}) and a == b
+
+
+def test_batch_envs_needs_perception_and_one_process(tmp_path):
+    with pytest.raises(ValueError, match="needs a perception checkpoint"):
+        evaluate(["Intersection"], ["constant_velocity"], episodes=2, steps=2, out=tmp_path, batch_envs=2, progress=False)
+    with pytest.raises(ValueError, match="workers=1"):
+        evaluate(["Intersection"], ["constant_velocity"], episodes=2, steps=2, out=tmp_path, batch_envs=2, workers=2,
+                 perception=str(CHECKPOINT), progress=False)
