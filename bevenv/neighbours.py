@@ -16,7 +16,9 @@ float rounding):
   ``-VEHICLE_LENGTH <= longitudinal < length + VEHICLE_LENGTH``. For straight lanes that is
   a rectangle; a sine lane adds its amplitude to the lateral bound; a circular lane needs
   the distance from its centre within ``radius -+ (width / 2 + 1)``. Other lane types are
-  never rejected (their objects all go to the exact test).
+  never rejected (their objects all go to the exact test). A query on one straight lane
+  (the common case) keeps only the objects that can be, or tie with, the nearest one
+  ahead and behind (:func:`straight_lane_candidates`).
 - collisions: highway-env's own spherical pre-check,
   ``|p_j - p_i| > (diag_i + diag_j) / 2 + speed_i dt``, on every pair at once.
 
