@@ -18,10 +18,11 @@ def _scenario_list(text: str) -> list[str]:
 
 
 def _cmd_bench(args) -> int:
-    from .eval.bench_sim import format_sim_bench, run_sim_bench
+    from .eval.bench_sim import format_sim_bench, format_traffic_bench, run_sim_bench, run_traffic_bench
 
-    rows = run_sim_bench(args.scenarios, steps=args.steps, seed=args.seed)
-    print(format_sim_bench(rows))
+    print(format_sim_bench(run_sim_bench(args.scenarios, steps=args.steps, seed=args.seed)))
+    if args.vehicles:
+        print(format_traffic_bench(run_traffic_bench(args.vehicles, steps=args.steps, seed=args.seed)))
     return 0
 
 
@@ -46,7 +47,7 @@ def _cmd_eval(args) -> int:
         args.scenarios, args.predictors, episodes=args.episodes, seed=args.seed, steps=args.steps,
         workers=args.workers, out=args.out, progress=not args.quiet, env_kwargs={"ego": args.ego},
         perception=args.perception, map_source=args.map_source, overwrite=args.overwrite, backend=args.backend,
-        ray_address=args.ray_address,
+        ray_address=args.ray_address, batch_envs=args.batch_envs,
     )
     print(format_table(result.summary))
     print(f"results in {result.out_dir}/: results.jsonl, summary.json, summary.csv")
@@ -85,6 +86,20 @@ def _cmd_bench_backend(args) -> int:
     bench = run_backend_bench(args.scenarios, args.predictors, episodes=args.episodes, steps=args.steps,
                               workers=args.workers, repeats=args.repeats, seed=args.seed)
     print(format_backend_bench(bench, args.workers))
+    return 0
+
+
+def _cmd_bench_loop(args) -> int:
+    from .atomic import check_writable, write_json_atomic
+    from .eval.bench_loop import format_step_bench, format_throughput_bench, run_step_bench, run_throughput_bench
+
+    check_writable(args.out)
+    step = run_step_bench(args.perception, args.predictor, episodes=args.episodes, steps=args.steps, seed=args.seed)
+    print(format_step_bench(step))
+    throughput = run_throughput_bench(args.perception, episodes=args.eval_episodes, steps=args.steps,
+                                      batch_envs=args.batch_envs, seed=args.seed)
+    print(format_throughput_bench(throughput))
+    write_json_atomic(args.out, {"step": step, "throughput": throughput})
     return 0
 
 
@@ -142,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="ms per step: raw highway-env vs bevenv at two image sizes")
     bench.add_argument("--scenarios", type=_scenario_list, default=None, help=f"comma-separated, default all: {all_scenarios}")
     bench.add_argument("--steps", type=int, default=200)
+    bench.add_argument("--vehicles", type=lambda s: [int(v) for v in s.split(",") if v], default=[],
+                       help="also Highway with these vehicle counts against raw highway-env, e.g. 20,50,100")
     bench.add_argument("--seed", type=seed, default=0)
     bench.set_defaults(func=_cmd_bench)
 
@@ -185,6 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=seed, default=0)
     ev.add_argument("--steps", type=int, default=200, help="step limit per episode")
     ev.add_argument("--workers", type=int, default=1, help="processes running whole episodes (with --backend ray: the local Ray's CPUs)")
+    ev.add_argument("--batch-envs", type=int, default=1,
+                    help="open loop with --perception: run this many episodes side by side, the map model batched across them")
     ev.add_argument("--out", default="runs/eval", help="results.jsonl, summary.json, summary.csv go here")
     ev.add_argument("--ego", choices=["autopilot", "agent"], default="autopilot",
                     help="who drives the ego: highway-env's IDM/MOBIL (default) or the IDLE meta-action")
@@ -228,6 +247,19 @@ def build_parser() -> argparse.ArgumentParser:
     bb.add_argument("--repeats", type=int, default=3, help="runs of every configuration (medians reported)")
     bb.add_argument("--seed", type=int, default=0)
     bb.set_defaults(func=_cmd_bench_backend)
+    return 0
+
+
+    loop = sub.add_parser("bench-loop", help="the default stack's closed-loop step (reference vs fast encoder) and eval throughput (1 vs N envs)")
+    loop.add_argument("--perception", default="checkpoints/streammapnet.pt")
+    loop.add_argument("--predictor", default="hivt")
+    loop.add_argument("--episodes", type=int, default=4, help="closed-loop episodes per encoder")
+    loop.add_argument("--steps", type=int, default=60)
+    loop.add_argument("--eval-episodes", type=int, default=8, help="open-loop episodes per throughput run")
+    loop.add_argument("--batch-envs", type=int, default=4)
+    loop.add_argument("--seed", type=seed, default=2_000_000, help="held-out (test-split) episode seeds")
+    loop.add_argument("--out", default="runs/bench_loop.json")
+    loop.set_defaults(func=_cmd_bench_loop)
 
     table = sub.add_parser("paper-table", help="the paper's table: train and score every map model x map setup (resumable)")
     table.add_argument("--train", default="data/pred_train", help="prediction training split (with features/<config>/)")

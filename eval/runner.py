@@ -63,10 +63,12 @@ class EvalResult:
 
 
 # ---------------------------------------------------------------------- one episode
-def run_episode(task: EpisodeTask, predictors: Mapping[str, Predictor]) -> list[dict]:
-    """Roll one episode out, forecast with every predictor each step, score, make records."""
+def run_episode(task: EpisodeTask, predictors: Mapping[str, Predictor], perception=None) -> list[dict]:
+    """Roll one episode out, forecast with every predictor each step, score, make records.
+    ``perception``: a Perception object to use instead of loading ``task.perception``."""
     env = BevEnv(task.scenario, **task.env_kwargs)
-    module = ForecastingModule.for_env(env, predictors, load_perception(task.perception), task.map_source)
+    perception = load_perception(task.perception) if perception is None else perception
+    module = ForecastingModule.for_env(env, predictors, perception, task.map_source)
     scorer = OpenLoopScorer()
     action = idle_action(env.action_space)
     timings: dict[str, dict[str, list[float]]] = {name: {} for name in predictors}
@@ -306,6 +308,7 @@ def evaluate(
     progress: bool = True,
     backend: str | Backend = "local",
     ray_address: str | None = None,
+    batch_envs: int = 1,
 ) -> EvalResult:
     """Run (or resume) an open-loop evaluation; write results.jsonl, summary.json and summary.csv.
 
@@ -318,10 +321,16 @@ def evaluate(
     ``out``; the summary files cover this call's scenarios, predictors and seeds only.
     ``overwrite`` replaces records of another producer under the same name. ``backend``
     ("local" or "ray", :mod:`bevenv.eval.backend`) runs the episodes; records are written
-    here only.
+    here only. ``batch_envs`` > 1 (with ``perception``, on the local backend) runs that many
+    episodes side by side in one process, the map model batched across them (instead of
+    ``workers``).
     """
     map_source = resolve_map_source(perception, map_source)
-    scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers, seed=seed)
+    scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers, seed=seed, batch_envs=batch_envs)
+    if batch_envs > 1 and (perception is None or workers > 1 or backend != "local"):
+        raise ValueError(f"batch_envs={batch_envs} batches the perception model across episodes of one local process: "
+                         f"it needs a perception checkpoint, workers=1 and the local backend "
+                         f"(got perception={perception!r}, workers={workers}, backend={backend!r})")
     executor = as_backend(backend, workers, ray_address)  # a bad choice is refused before any work
     specs = resolve_predictors(predictors)
     module = check_stack(specs, perception, map_source)  # every file read and checked before any work
@@ -341,7 +350,8 @@ def evaluate(
                   describe_episode)
         bar = Progress(len(tasks), "eval", enabled=progress)
         with executor:
-            for _, new in bar.results(executor.run(job, tasks)):
+            outcomes = batched_outcomes(tasks, resolved, batch_envs) if batch_envs > 1 else executor.run(job, tasks)
+            for _, new in bar.results(outcomes):
                 new = [{**r, "producer": producers[r["predictor"]]} for r in new]
                 append_records(path, new)
                 records += new
@@ -352,6 +362,13 @@ def evaluate(
         write_summary(summary, out_dir)
     bar.raise_failures()
     return EvalResult(ours, summary, out_dir)
+
+
+def batched_outcomes(tasks: list[EpisodeTask], predictors: dict[str, Predictor], batch_envs: int):
+    """(task, records) pairs of episodes run ``batch_envs`` at a time (:mod:`bevenv.eval.batched`)."""
+    from .batched import run_tasks_batched
+
+    return ((None, records) for records in run_tasks_batched(tasks, predictors, batch_envs))
 
 
 def report_reuse(path: Path, episodes: int) -> None:
