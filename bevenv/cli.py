@@ -245,10 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
     bb.add_argument("--steps", type=int, default=100)
     bb.add_argument("--workers", type=count_list, default=[1, 2], help="comma-separated worker counts")
     bb.add_argument("--repeats", type=int, default=3, help="runs of every configuration (medians reported)")
-    bb.add_argument("--seed", type=int, default=0)
+    bb.add_argument("--seed", type=seed, default=0)
     bb.set_defaults(func=_cmd_bench_backend)
-    return 0
-
 
     loop = sub.add_parser("bench-loop", help="the default stack's closed-loop step (reference vs fast encoder) and eval throughput (1 vs N envs)")
     loop.add_argument("--perception", default="checkpoints/streammapnet.pt")
