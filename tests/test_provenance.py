@@ -14,25 +14,11 @@ import pytest
 from bevenv import atomic, cli
 from bevenv import predictor as predictor_module
 from bevenv.eval import output, provenance, runner
+from test_entry_point import PLUGIN
 
 ROOT = Path(__file__).resolve().parents[1]
 
-STUB = '''
-import numpy as np
-from bevenv.predictor import Predictor
-from bevenv.types import FUTURE_STEPS, NUM_MODES, Forecast
-
-
-class Still(Predictor):
-    name = "still"
-
-    def predict(self, inputs):
-        n = len(inputs.target_ids)
-        rows = [list(inputs.history.track_ids).index(i) for i in inputs.target_ids]
-        now = inputs.history.xy[rows, -1]
-        traj = np.broadcast_to(now[:, None, None], (n, NUM_MODES, FUTURE_STEPS, 2)).astype(np.float32)
-        return Forecast(inputs.target_ids, traj, np.full((n, NUM_MODES), 1 / NUM_MODES, np.float32))
-'''
+STUB = PLUGIN  # a stand-still predictor, in a file the tests can edit
 
 
 @pytest.fixture
@@ -47,7 +33,7 @@ def still(tmp_path, monkeypatch):
 
     predictor_module.available_predictors()  # the built-ins first, so the copy holds them
     monkeypatch.setattr(predictor_module, "_REGISTRY", dict(predictor_module._REGISTRY))
-    predictor_module.register_predictor("still", still_predictor.Still)
+    predictor_module.register_predictor("still", still_predictor.StandStill)
     return folder / "still_predictor.py"
 
 
@@ -59,14 +45,14 @@ def test_every_record_names_its_producer(tmp_path, still):
     records = small(tmp_path).records
     fp = records[0]["producer"]
     assert fp["bevenv"] == provenance.package_version()
-    assert fp["predictor"]["spec"] == "still" and fp["predictor"]["class"] == "still_predictor.Still"
+    assert fp["predictor"]["spec"] == "still" and fp["predictor"]["class"] == "still_predictor.StandStill"
     assert len(fp["predictor"]["source_sha256"]) == 64
     assert all(r["env_kwargs"]["ego"] == "autopilot" for r in records)  # the API's default is the CLI's
 
 
 def test_an_edited_predictor_is_refused_then_replaced_with_overwrite(tmp_path, still):
     first = small(tmp_path).records
-    still.write_text(STUB.replace("np.float32))", "np.float32))  # edited"))
+    still.write_text(STUB + "\n# edited\n")
     with pytest.raises(ValueError, match=r"'still' \(predictor.source_sha256: \w{12} -> \w{12}\).*--overwrite"):
         small(tmp_path)
     again = small(tmp_path, overwrite=True).records
