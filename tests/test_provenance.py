@@ -14,11 +14,10 @@ import pytest
 from bevenv import atomic, cli
 from bevenv import predictor as predictor_module
 from bevenv.eval import output, provenance, runner
-from test_entry_point import PLUGIN
+from test_entry_point import PLUGIN  # a stand-still predictor, written to a file the tests can edit
 
 ROOT = Path(__file__).resolve().parents[1]
 
-STUB = PLUGIN  # a stand-still predictor, in a file the tests can edit
 
 
 @pytest.fixture
@@ -26,7 +25,7 @@ def still(tmp_path, monkeypatch):
     """A predictor whose source lives in a file the test can edit, registered as 'still'."""
     folder = tmp_path / "plug"
     folder.mkdir()
-    (folder / "still_predictor.py").write_text(STUB)
+    (folder / "still_predictor.py").write_text(PLUGIN)
     monkeypatch.syspath_prepend(str(folder))
     monkeypatch.delitem(sys.modules, "still_predictor", raising=False)
     import still_predictor
@@ -52,7 +51,7 @@ def test_every_record_names_its_producer(tmp_path, still):
 
 def test_an_edited_predictor_is_refused_then_replaced_with_overwrite(tmp_path, still):
     first = small(tmp_path).records
-    still.write_text(STUB + "\n# edited\n")
+    still.write_text(PLUGIN + "\n# edited\n")
     with pytest.raises(ValueError, match=r"'still' \(predictor.source_sha256: \w{12} -> \w{12}\).*--overwrite"):
         small(tmp_path)
     again = small(tmp_path, overwrite=True).records
