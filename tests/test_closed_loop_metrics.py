@@ -13,6 +13,7 @@ from bevenv.eval.metrics.closed_loop import (
     EpisodeTrace,
     boxes_overlap,
     closed_loop_metrics,
+    comfort_signals,
     comfort_violations,
     drivable_area_compliance,
     driving_direction_compliance,
@@ -187,6 +188,55 @@ def test_comfort_by_hand():
     v = comfort_violations(0.9 * t, np.full(40, 6.0))
     assert v["lat_accel"] and not v["yaw_rate"]
     assert comfort_violations(1.0 * t, np.full(40, 1.0))["yaw_rate"]  # above 0.95 rad/s
+
+
+def _speeds_with_acceleration_step(a: float, v0: float = 20.0, n: int = 60, at: int = 20) -> np.ndarray:
+    """Constant speed v0, then constant acceleration a from step ``at`` on (0.1 s steps)."""
+    k = np.arange(n)
+    return v0 + a * 0.1 * np.clip(k - at, 0, None)
+
+
+def test_comfort_acceleration_step_passes_like_nuplan():
+    # 0 -> 2 m/s^2 at 20 m/s: the acceleration jumps by 2 in one step. nuPlan smooths it over
+    # 8 samples, then differentiates over 15: the peak jerk of an order-2 Savitzky-Golay slope
+    # on a unit step is sum(k, k=1..7) / sum(k^2, k=-7..7) / dt = 28 / 280 / 0.1 = 1 per m/s^2,
+    # about 2.0 m/s^3 here (a window-5 derivative would give 5.2 > 4.13 and fail).
+    speed = _speeds_with_acceleration_step(2.0)
+    sig = comfort_signals(np.zeros_like(speed), speed)
+    assert np.abs(sig["lon_jerk"]).max() == pytest.approx(2.0, abs=0.05)
+    assert np.abs(sig["jerk"]).max() == pytest.approx(2.0, abs=0.05)
+    assert sig["lon_accel"][-1] == pytest.approx(2.0)
+    assert is_comfortable(np.zeros_like(speed), speed) == 1.0
+
+
+def test_comfort_constant_five_fails():
+    speed = 10.0 + 5.0 * 0.1 * np.arange(60)
+    v = comfort_violations(np.zeros(60), speed)
+    assert v["lon_accel"] and not v["lon_jerk"] and not v["jerk"]
+    assert is_comfortable(np.zeros(60), speed) == 0.0
+
+
+def test_comfort_steady_turn_has_zero_jerk():
+    # 10 m/s at 0.3 rad/s: 3 m/s^2 lateral, constant, so the acceleration magnitude is constant.
+    t = np.arange(60) * 0.1
+    sig = comfort_signals(0.3 * t, np.full(60, 10.0))
+    assert np.abs(sig["jerk"]).max() < 1e-6 and np.abs(sig["lon_jerk"]).max() < 1e-6
+    assert np.abs(sig["yaw_accel"]).max() < 1e-6
+    assert sig["lat_accel"] == pytest.approx(np.full(60, 3.0))
+    assert sig["yaw_rate"] == pytest.approx(np.full(60, 0.3))
+
+
+def test_comfort_bounds_are_strict():
+    # Exactly 2.40 m/s^2 sits on nuPlan's bound, which (min < value < max) rejects.
+    speed = 10.0 + 2.40 * 0.1 * np.arange(40)
+    assert comfort_violations(np.zeros(40), speed)["lon_accel"] is True
+    speed = 10.0 + 2.39 * 0.1 * np.arange(40)
+    assert comfort_violations(np.zeros(40), speed)["lon_accel"] is False
+
+
+def test_comfort_short_episodes_do_not_raise():
+    assert is_comfortable(np.zeros(1), np.full(1, 5.0)) == 1.0
+    assert is_comfortable(np.zeros(3), np.array([5.0, 5.1, 5.2])) == 1.0
 
 
 # ---------------------------------------------------------------------- score, aggregate

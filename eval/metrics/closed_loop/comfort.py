@@ -1,19 +1,32 @@
-"""Comfort, after nuPlan's ``ego_is_comfortable``: every signal within nuPlan's bounds.
+"""Comfort, as nuPlan's ``ego_is_comfortable`` computes it: six signals within strict bounds.
 
-nuPlan's published bounds (its ``ego_*_statistics`` configs), used here as they are:
+nuPlan's bounds (``ego_*_statistics`` configs of nuplan-devkit), each checked strictly
+(``min < value < max`` for every sample, ``WithinBoundMetricBase._compute_within_bound``):
 
-- longitudinal acceleration in [-4.05, 2.40] m/s^2;
-- |lateral acceleration| below 4.89 m/s^2;
-- |yaw rate| below 0.95 rad/s;
-- |yaw acceleration| below 1.93 rad/s^2;
-- |longitudinal jerk| below 4.13 m/s^3;
-- |jerk| (magnitude of the jerk vector) below 8.37 m/s^3.
+- longitudinal acceleration in (-4.05, 2.40) m/s^2;
+- |lateral acceleration| < 4.89 m/s^2;
+- |yaw rate| < 0.95 rad/s;
+- |yaw acceleration| < 1.93 rad/s^2;
+- |longitudinal jerk| < 4.13 m/s^3;
+- |jerk| < 8.37 m/s^3, where jerk is the derivative of the acceleration *magnitude*.
 
-The signals are derived from the ego's pose and speed at 10 Hz with Savitzky-Golay
-derivatives (window 5, polynomial order 2: nuPlan's ``approximate_derivatives`` default):
-acceleration and jerk vectors from the velocity vector, then projected on the heading;
-yaw rate and yaw acceleration from the unwrapped heading. Episodes shorter than the window
-use central differences. Binary, weight 2 in the score.
+The extractors (nuplan ``metrics/utils/state_extractors.py``), all Savitzky-Golay filters
+over the 10 Hz ego states, windows cut to the episode's length:
+
+- acceleration (lon, lat, magnitude): the ego state's acceleration smoothed with window 8,
+  polynomial order 2 (``extract_ego_acceleration``);
+- jerk: the first derivative of that smoothed acceleration, window 15, order 2
+  (``extract_ego_jerk``); longitudinal jerk from the longitudinal component, jerk from the
+  magnitude;
+- yaw rate: first derivative of the unwrapped heading, window 5, order 2; yaw acceleration:
+  its second derivative, window 5, order 3 (``extract_ego_yaw_rate`` passes no window, so
+  ``approximate_derivatives``' default of 5 applies);
+- every signal rounded to 8 decimals.
+
+Departure (bevenv keeps poses and speeds, not nuPlan's dynamic car state): the ego state's
+acceleration is rebuilt from them as the motion model applied it over the last step, the
+backward difference of the speed (longitudinal) and speed times the backward-difference
+yaw rate (lateral, the centripetal acceleration); the first step repeats the second's.
 """
 
 from __future__ import annotations
@@ -28,50 +41,67 @@ MAX_ABS_YAW_RATE = 0.95  # rad/s
 MAX_ABS_YAW_ACCEL = 1.93  # rad/s^2
 MAX_ABS_LON_JERK = 4.13  # m/s^3
 MAX_ABS_MAG_JERK = 8.37  # m/s^3
-WINDOW, POLY_ORDER = 5, 2
+
+ACCEL_WINDOW, ACCEL_ORDER = 8, 2
+JERK_WINDOW, JERK_ORDER = 15, 2
+YAW_WINDOW, YAW_RATE_ORDER, YAW_ACCEL_ORDER = 5, 2, 3
+DECIMALS = 8
+SIGNALS = ("lon_accel", "lat_accel", "yaw_rate", "yaw_accel", "lon_jerk", "jerk")
+# (low, high) per signal, both exclusive.
+BOUNDS: dict[str, tuple[float, float]] = {
+    "lon_accel": (MIN_LON_ACCEL, MAX_LON_ACCEL),
+    "lat_accel": (-MAX_ABS_LAT_ACCEL, MAX_ABS_LAT_ACCEL),
+    "yaw_rate": (-MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE),
+    "yaw_accel": (-MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL),
+    "lon_jerk": (-MAX_ABS_LON_JERK, MAX_ABS_LON_JERK),
+    "jerk": (-MAX_ABS_MAG_JERK, MAX_ABS_MAG_JERK),
+}
 
 
-def _derivative(y: np.ndarray, dt: float, order: int = 1) -> np.ndarray:
+def savgol(y: np.ndarray, window: int, order: int, deriv: int = 0, dt: float = 1.0) -> np.ndarray:
+    """nuPlan's Savitzky-Golay step: the window cut to the series' length (and the order
+    below the window, which nuPlan would reject, for series under four samples)."""
     y = np.asarray(y, np.float64)
-    if len(y) >= WINDOW:
-        return savgol_filter(y, WINDOW, POLY_ORDER, deriv=order, delta=dt, axis=0)
-    out = y
-    for _ in range(order):
-        out = np.gradient(out, dt, axis=0) if len(out) > 1 else np.zeros_like(out)
-    return out
+    window = min(window, len(y))
+    order = min(order, window - 1)
+    if deriv > order:
+        return np.zeros_like(y)
+    return np.round(savgol_filter(y, window, order, deriv=deriv, delta=dt), DECIMALS)
+
+
+def state_accelerations(heading: np.ndarray, speed: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(lon, lat) acceleration the ego state carries at each step: what moved it there."""
+    heading = np.unwrap(np.asarray(heading, np.float64))
+    speed = np.asarray(speed, np.float64)
+    if len(speed) < 2:
+        return np.zeros_like(speed), np.zeros_like(speed)
+    lon = np.diff(speed) / dt
+    lat = speed[1:] * np.diff(heading) / dt
+    return np.r_[lon[0], lon], np.r_[lat[0], lat]
 
 
 def comfort_signals(heading: np.ndarray, speed: np.ndarray, dt: float = 0.1) -> dict[str, np.ndarray]:
-    """(T,) time series: lon_accel, lat_accel, yaw_rate, yaw_accel, lon_jerk, jerk."""
+    """(T,) time series of the six signals nuPlan bounds, named as :data:`SIGNALS`."""
     heading = np.unwrap(np.asarray(heading, np.float64))
-    speed = np.asarray(speed, np.float64)
-    f = np.stack([np.cos(heading), np.sin(heading)], -1)
-    s = np.stack([-np.sin(heading), np.cos(heading)], -1)
-    accel = _derivative(speed[:, None] * f, dt)
-    lon = (accel * f).sum(-1)
+    lon, lat = state_accelerations(heading, speed, dt)
+    lon_s = savgol(lon, ACCEL_WINDOW, ACCEL_ORDER)
+    mag_s = savgol(np.hypot(lon, lat), ACCEL_WINDOW, ACCEL_ORDER)
     return {
-        "lon_accel": lon,
-        "lat_accel": (accel * s).sum(-1),
-        "yaw_rate": _derivative(heading, dt),
-        "yaw_accel": _derivative(heading, dt, 2),
-        "lon_jerk": _derivative(lon, dt),
-        "jerk": np.linalg.norm(_derivative(speed[:, None] * f, dt, 2), axis=-1),
+        "lon_accel": lon_s,
+        "lat_accel": savgol(lat, ACCEL_WINDOW, ACCEL_ORDER),
+        "yaw_rate": savgol(heading, YAW_WINDOW, YAW_RATE_ORDER, 1, dt),
+        "yaw_accel": savgol(heading, YAW_WINDOW, YAW_ACCEL_ORDER, 2, dt),
+        "lon_jerk": savgol(lon_s, JERK_WINDOW, JERK_ORDER, 1, dt),
+        "jerk": savgol(mag_s, JERK_WINDOW, JERK_ORDER, 1, dt),
     }
 
 
 def comfort_violations(heading: np.ndarray, speed: np.ndarray, dt: float = 0.1) -> dict[str, bool]:
-    """Which of nuPlan's six bounds the episode breaks."""
+    """Which of nuPlan's six bounds the episode breaks (a sample on a bound breaks it)."""
     if len(speed) < 2:
-        return {k: False for k in ("lon_accel", "lat_accel", "yaw_rate", "yaw_accel", "lon_jerk", "jerk")}
+        return {k: False for k in SIGNALS}
     sig = comfort_signals(heading, speed, dt)
-    return {
-        "lon_accel": bool(sig["lon_accel"].min() < MIN_LON_ACCEL or sig["lon_accel"].max() > MAX_LON_ACCEL),
-        "lat_accel": bool(np.abs(sig["lat_accel"]).max() >= MAX_ABS_LAT_ACCEL),
-        "yaw_rate": bool(np.abs(sig["yaw_rate"]).max() >= MAX_ABS_YAW_RATE),
-        "yaw_accel": bool(np.abs(sig["yaw_accel"]).max() >= MAX_ABS_YAW_ACCEL),
-        "lon_jerk": bool(np.abs(sig["lon_jerk"]).max() >= MAX_ABS_LON_JERK),
-        "jerk": bool(np.abs(sig["jerk"]).max() >= MAX_ABS_MAG_JERK),
-    }
+    return {k: bool(not np.all((sig[k] > lo) & (sig[k] < hi))) for k, (lo, hi) in BOUNDS.items()}
 
 
 def is_comfortable(heading: np.ndarray, speed: np.ndarray, dt: float = 0.1) -> float:
