@@ -31,13 +31,15 @@ from .render.cameras import VEHICLE_HEIGHT, Boxes, CameraRenderer
 from .render.ground import GroundCanvas
 from .render.topdown import camera_mosaic, compose, topdown_panel
 from .scenarios import Scenario, get_scenario
+from .trajectory_action import check_trajectory_action, hand_ego_to_tracker, trajectory_space
 from .types import HISTORY_STEPS, MAP_POINTS, STEP_SECONDS, MapClass, VectorMap
 from .world import History, TrackIds, WorldState, snapshot
 
 POLICY_FREQUENCY = 10  # Hz: bevenv always steps at 10 Hz
 # highway-env options that bevenv owns; everything else in highway_config passes through.
 _RESERVED_HIGHWAY_KEYS = ("observation", "policy_frequency", "simulation_frequency")
-_ACTIONS = {"discrete": None, "continuous": {"type": "ContinuousAction"}}
+# "trajectory": the scenario's own ego, driven by bevenv's tracker (bevenv.trajectory_action).
+_ACTIONS = {"discrete": None, "continuous": {"type": "ContinuousAction"}, "trajectory": None}
 EGO_DRIVERS = ("agent", "autopilot")
 _INT_MAX = np.iinfo(np.int64).max
 
@@ -84,7 +86,7 @@ class EnvConfig:
     agent_radius: float = 50.0  # m: vehicles farther from the ego are not in the history
     x_range: tuple[float, float] = (-15.0, 15.0)  # perception range, ego frame
     y_range: tuple[float, float] = (-30.0, 30.0)
-    action: str = "discrete"  # highway-env's DiscreteMetaAction, or "continuous"
+    action: str = "discrete"  # highway-env's DiscreteMetaAction, "continuous", or "trajectory" (tracked plans)
     # "agent": the actions passed to step() drive the ego. "autopilot": highway-env's IDM/MOBIL
     # driver takes the ego along its route and actions are ignored (open-loop evaluation
     # and datasets, where the ego should drive like the traffic around it).
@@ -145,7 +147,8 @@ class BevEnv(gym.Env):
         self.config = EnvConfig.from_kwargs(**kwargs)
         self.rig = self.config.rig()
         self._sim = self._make_simulator()
-        self.action_space = self._sim.action_space
+        self.action_space = trajectory_space() if self.config.action == "trajectory" else self._sim.action_space
+        self._driver = None  # the tracker of action="trajectory"
         self.observation_space = self._observation_space()
         self._renderer = CameraRenderer(self.rig, depth=self.config.depth)
         self._intrinsics = self._renderer.intrinsics
@@ -228,6 +231,8 @@ class BevEnv(gym.Env):
         self._canvas = GroundCanvas(self._geometry)
         if self.config.ego == "autopilot":
             _hand_ego_to_autopilot(self._sim)
+        elif self.config.action == "trajectory":
+            self._driver = hand_ego_to_tracker(self._sim)
         self._step = 0
         self._tracks.reset(self._sim.vehicle)
         self._history.reset()
@@ -238,9 +243,14 @@ class BevEnv(gym.Env):
     def step(self, action):
         if self._geometry is None:
             raise RuntimeError("call reset() before step()")
-        if not self.action_space.contains(action if not isinstance(action, list) else np.asarray(action, np.float32)):
+        if self.config.action == "trajectory":
+            trajectory = check_trajectory_action(action, self.action_space)
+        elif not self.action_space.contains(action if not isinstance(action, list) else np.asarray(action, np.float32)):
             raise ValueError(f"action {action!r} is not in the action space {self.action_space}")
         start = time.perf_counter()
+        if self._driver is not None:  # the tracker sets the ego's command; highway-env gets none
+            self._driver.execute(trajectory)
+            action = None
         _, reward, terminated, truncated, sim_info = self._sim.step(action)
         self._step += 1
         timings = {"sim": (time.perf_counter() - start) * 1e3}

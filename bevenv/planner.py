@@ -29,9 +29,10 @@ class ActionSpec:
     """What the ego's action space means, read from highway-env's action type.
 
     ``kind`` is "discrete" (DiscreteMetaAction: ``actions`` maps index -> meta-action label,
-    ``target_speeds`` the cruise-control set points) or "continuous" (ContinuousAction:
+    ``target_speeds`` the cruise-control set points), "continuous" (ContinuousAction:
     ``longitudinal`` / ``lateral`` say which of acceleration and steering the action holds,
-    in that order, each normalised to [-1, 1] over its range).
+    in that order, each normalised to [-1, 1] over its range) or "trajectory"
+    (``BevEnv(action="trajectory")``: an ego-frame trajectory, :mod:`bevenv.control`).
     """
 
     kind: str
@@ -46,6 +47,9 @@ class ActionSpec:
     @classmethod
     def from_env(cls, env) -> "ActionSpec":
         """Read the action type of a bevenv env (or anything whose ``unwrapped.simulator`` is highway-env)."""
+        config = getattr(env.unwrapped, "config", None)
+        if getattr(config, "action", None) == "trajectory":
+            return cls("trajectory")
         sim = getattr(env.unwrapped, "simulator", env.unwrapped)
         action_type = sim.action_type
         actions = getattr(action_type, "actions", None)
@@ -67,7 +71,10 @@ class ActionSpec:
         return None
 
     def idle(self):
-        """The do-nothing action: IDLE, or zero acceleration and steering."""
+        """The do-nothing action: IDLE, or zero acceleration and steering (trajectories have none:
+        a trajectory planner always plans)."""
+        if self.kind == "trajectory":
+            raise ValueError("a trajectory action space has no idle action; return a planned trajectory")
         if self.kind == "discrete":
             return self.index("IDLE")
         return np.zeros(int(self.longitudinal) + int(self.lateral), np.float32)
@@ -82,6 +89,9 @@ class Planner(abc.ABC):
     autopilot: ClassVar[bool] = False
     #: False for planners that ignore forecasts (the runner then runs no predictor for them).
     uses_forecasts: ClassVar[bool] = True
+    #: The ``BevEnv(action=...)`` the planner's actions are for ("trajectory" for trajectory
+    #: planners); None keeps the env's configured action space.
+    action_mode: ClassVar[str | None] = None
 
     spec: ActionSpec | None = None
 

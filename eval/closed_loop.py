@@ -255,6 +255,8 @@ def closed_loop_rollout(env: BevEnv, planner: Planner, module: ForecastingModule
 def make_env(task: ClosedLoopTask, planner: Planner, render_mode: str | None = None) -> BevEnv:
     kwargs = dict(task.env_kwargs)
     kwargs["ego"] = "autopilot" if planner.autopilot else "agent"
+    if planner.action_mode is not None:
+        kwargs["action"] = planner.action_mode
     return BevEnv(task.scenario, render_mode=render_mode, **kwargs)
 
 
@@ -272,7 +274,7 @@ def run_closed_loop_episode(task: ClosedLoopTask, predictors: Mapping[str, Predi
     trace = tracer.trace()
     reference = task.reference_progress_m
     metrics = closed_loop_metrics(trace, reference)
-    if planner.autopilot and reference is None:  # the reference is its own yardstick
+    if task.planner == REFERENCE and reference is None:  # the reference is its own yardstick
         metrics = closed_loop_metrics(trace, metrics["progress_m"])
     collisions = episode_collisions(trace)
     ids = tracer.track_ids()
@@ -438,8 +440,8 @@ def _run_tasks(tasks: list[ClosedLoopTask], predictors: dict, planners: dict, wo
 
 def _resolve_planners(planners: Sequence[str | Planner]) -> dict[str, Planner]:
     out = resolve_named(planners, make_planner, "planner")
-    if REFERENCE in out and not out[REFERENCE].autopilot:
-        raise ValueError(f"the planner name {REFERENCE!r} is kept for the privileged reference")
+    if REFERENCE in out and out[REFERENCE].uses_forecasts:
+        raise ValueError(f"the planner name {REFERENCE!r} is kept for the privileged reference (which uses no forecasts)")
     return out
 
 
@@ -498,7 +500,7 @@ def evaluate_closed_loop(
     # Phase 1: the reference rollouts, whose progress the others are normalised by.
     ref_tasks = [task(s, i, REFERENCE, REFERENCE_PREDICTOR, "none") for s in scenarios for i in range(episodes)
                  if (s, seed + i, REFERENCE, REFERENCE_PREDICTOR, "none") not in done]
-    combos = [(name, pred, mode) for name, planner in plans.items() if not planner.autopilot
+    combos = [(name, pred, mode) for name, planner in plans.items() if name != REFERENCE
               for pred in (order if planner.uses_forecasts else [NO_PREDICTOR])
               for mode in (modes if planner.uses_forecasts and pred != NO_PREDICTOR else ["none"])]
     key = lambda s, i, c: (s, seed + i, c[0], label(c[1]), c[2])

@@ -105,6 +105,8 @@ def record_video(scenario: str, predictor: str = "lane_following", planner: str 
     plan = make_planner(planner)
     kwargs = dict(env_kwargs or {})
     kwargs["ego"] = "autopilot" if plan.autopilot else "agent"
+    if plan.action_mode is not None:
+        kwargs["action"] = plan.action_mode
     env = BevEnv(scenario, **kwargs)
     module = None
     if plan.uses_forecasts and predictor != NO_PREDICTOR:

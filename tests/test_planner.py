@@ -135,7 +135,8 @@ def test_lateral_model_and_steering():
 
 def test_registry_and_setup_errors():
     assert {"forecast", "reference"} <= set(available_planners())
-    assert isinstance(make_planner("reference"), ReferencePlanner) and ReferencePlanner.autopilot
+    assert isinstance(make_planner("reference"), ReferencePlanner) and ReferencePlanner.action_mode == "trajectory"
+    assert make_planner("autopilot").autopilot
     with pytest.raises(ValueError, match="unknown planner"):
         make_planner("nope")
     with pytest.raises(ValueError, match="already registered"):

@@ -1,21 +1,45 @@
-"""The privileged reference driver: highway-env's IDM/MOBIL takes the ego's place.
+"""The privileged reference: nuPlan's IDM planner along the route, on the true present.
 
-:class:`ReferencePlanner` plans nothing itself: the runner builds its env with
-``ego="autopilot"``, so highway-env's ``IDMVehicle`` (IDM car following, MOBIL lane changes)
-drives the ego along its route with full knowledge of the other vehicles' states. Its
-rollout of each scenario and seed gives the progress the closed-loop ``progress`` metric is
-normalised by (nuPlan normalises by the logged expert).
+:class:`ReferencePlanner` (``"reference"``) is a trajectory planner: every step it follows
+the centerline of the ego's lane on its navigation route (``obs["route"]``) with an IDM
+speed profile up to the lane's speed limit, behind the vehicles that block the lane now or
+will enter it before the ego passes, read from the true current state of every observed
+vehicle continued at constant velocity (privileged: no perception, no forecaster). It
+keeps its lane, as nuPlan's IDM planner does. Its rollout of each scenario and seed gives
+the progress that the closed-loop ``progress`` metric is normalised by (nuPlan normalises
+by the logged expert).
+
+:class:`AutopilotPlanner` (``"autopilot"``) is the former reference: highway-env's own
+IDM/MOBIL driving the ego (``BevEnv(ego="autopilot")``), through highway-env's controller.
 """
 
 from __future__ import annotations
 
-from ...types import Forecast
+import numpy as np
+
 from ...planner import Planner, register_planner
+from ...types import Forecast
+from .trajectory import IDMParams, constant_velocity_futures, idm_trajectory, route_path, speed_limit
 
 
 @register_planner("reference")
 class ReferencePlanner(Planner):
     name = "reference"
+    action_mode = "trajectory"
+    uses_forecasts = False
+
+    def __init__(self, params: IDMParams = IDMParams()):
+        self.params = params
+
+    def act(self, observation: dict, forecast: Forecast | None) -> np.ndarray:
+        """The ego-frame IDM trajectory (40 rows of x, y, heading, speed); ``forecast`` is unused."""
+        return idm_trajectory(observation, route_path(observation), constant_velocity_futures(observation),
+                              speed_limit(observation), self.params)
+
+
+@register_planner("autopilot")
+class AutopilotPlanner(Planner):
+    name = "autopilot"
     autopilot = True
     uses_forecasts = False
 

@@ -4,7 +4,9 @@
 going from the simulator's road network: the lane it is on (its target lane while a lane
 change runs) and the lanes beside it, each followed along the ego's navigation route (or,
 without one, the straightest continuation) for ``length`` metres, resampled every
-``spacing`` metres from ``back`` metres behind the ego. This is the ego's own mission
+``spacing`` metres from ``back`` metres behind the ego. Where the network leaves a gap
+between consecutive lanes (highway-env's roundabout entries and exits meet the ring beside
+it), the path is bridged along the neighbouring lane (:meth:`RouteProvider._bridge`). This is the ego's own mission
 knowledge (nuPlan hands planners their route the same way); it says nothing about other
 vehicles. Lane geometry comes from the episode's :class:`~bevenv.gt_map.RoadGeometry`,
 sampled once per episode, so a step costs a few projections and array cuts.
@@ -24,10 +26,23 @@ ROUTE_POINTS = 128
 ROUTE_SPACING = 1.0  # m
 ROUTE_BACK = 4.0  # m behind the ego's projection
 MAX_SEGMENTS = 8
+BRIDGE_GAP_M = 1.0  # a gap between consecutive lanes wider than this is bridged
+BRIDGE_REACH_M = 3.0  # a bridging lane passes this close to both ends of the gap
+BRIDGE_MAX_M = 30.0
 
 
 def _arc(points: np.ndarray) -> np.ndarray:
     return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]
+
+
+def _project(center: np.ndarray, arc: np.ndarray, point: np.ndarray) -> tuple[float, float]:
+    """(arc length, distance) of the point's nearest foot on the polyline."""
+    a, seg = center[:-1], np.diff(center, axis=0)
+    length2 = np.maximum((seg**2).sum(-1), 1e-12)
+    t = np.clip(((point - a) * seg).sum(-1) / length2, 0.0, 1.0)
+    dist = np.linalg.norm(a + t[:, None] * seg - point, axis=1)
+    i = int(np.argmin(dist))
+    return float(arc[i] + t[i] * np.sqrt(length2[i])), float(dist[i])
 
 
 def _heading(points: np.ndarray, at_end: bool) -> float:
@@ -94,6 +109,8 @@ class RouteProvider:
                 part = np.vstack([center[0] + start * direction, part])
             if pieces and len(part) and np.linalg.norm(part[0] - pieces[-1][-1]) < 1e-6:
                 part = part[1:]
+            elif pieces and len(part) and np.linalg.norm(part[0] - pieces[-1][-1]) > BRIDGE_GAP_M:
+                pieces.append(self._bridge(pieces[-1][-1], part[0]))
             if len(part):
                 pieces.append(part)
                 length_so_far = float(_arc(np.vstack(pieces))[-1])
@@ -119,6 +136,28 @@ class RouteProvider:
             direction /= max(np.linalg.norm(direction), 1e-9)
             out[beyond] = pts[-1] + (s[beyond] - arc[-1])[:, None] * direction
         return out
+
+    def _bridge(self, end: np.ndarray, start: np.ndarray) -> np.ndarray:
+        """Points from a lane's end to the next lane's start where the network leaves a gap
+        (highway-env's roundabout entries end, and its exits begin, beside the ring lane).
+
+        The bridge runs along the lane that passes closest to both points (the ring), its
+        lateral offset blended from the end's to the start's, so the ego changes lanes there
+        on the road instead of cutting the chord across the kerb. Without such a lane, none.
+        """
+        best, best_cost = None, BRIDGE_REACH_M * 2
+        for center, arc in self._lanes.values():
+            (s1, d1), (s2, d2) = (_project(center, arc, p) for p in (end, start))
+            if d1 < BRIDGE_REACH_M and d2 < BRIDGE_REACH_M and 0.0 < s2 - s1 < BRIDGE_MAX_M and d1 + d2 < best_cost:
+                best, best_cost = (center, arc, s1, s2), d1 + d2
+        if best is None:
+            return np.zeros((0, 2))
+        center, arc, s1, s2 = best
+        s = np.arange(s1, s2, self.spacing)[1:]
+        along = np.stack([np.interp(s, arc, center[:, 0]), np.interp(s, arc, center[:, 1])], -1)
+        at = lambda v: np.array([np.interp(v, arc, center[:, 0]), np.interp(v, arc, center[:, 1])])
+        u = ((s - s1) / (s2 - s1))[:, None]
+        return along + (1 - u) * (end - at(s1)) + u * (start - at(s2))
 
     def _successor(self, network, key, route):
         a, b, i = key

@@ -36,6 +36,7 @@ from .collision import (
     flagged_contacts,
     collision_type,
     find_collisions,
+    is_at_fault,
     no_at_fault_collisions_score,
     overlaps,
 )
@@ -125,7 +126,7 @@ __all__ = [
     "Collision", "CollisionType", "EpisodeTrace", "MetricFn",
     "at_fault_steps", "bearing_angle", "box_axes", "box_corners", "boxes_overlap", "closed_loop_metrics",
     "collision_type", "comfort_signals", "flagged_contacts", "comfort_violations", "drivable_area_compliance",
-    "driving_direction_compliance", "episode_collisions", "find_collisions", "is_comfortable", "make_metric", "making_progress",
+    "driving_direction_compliance", "episode_collisions", "find_collisions", "is_at_fault", "is_comfortable", "make_metric", "making_progress",
     "max_off_road_distance", "no_at_fault_collisions_score", "nuplan_score", "off_road_steps", "overlaps",
     "overspeed", "progress_along_lanes", "progress_ratio", "projection_times", "relevant_tracks",
     "speed_limit_compliance", "time_to_collision", "total_progress", "ttc_within_bound", "windowed_progress",

@@ -1,0 +1,235 @@
+"""A PDM-Closed-style planner (Dauner et al., "Parting with Misconceptions about
+Learning-based Vehicle Motion Planning", CoRL 2023), on bevenv's forecasts.
+
+Every step, as PDM-Closed does:
+
+1. **Proposals**: the route's centerline (``obs["route"]``, the ego's lane) shifted by each
+   of ``lateral_offsets`` (-1, 0, +1 m), times an IDM speed profile towards each of
+   ``speed_factors`` (0.2 ... 1.0) of the speed limit, behind the vehicles the most likely
+   forecast mode puts on that path (15 proposals of 4 s).
+2. **Simulation**: each proposal is tracked by the same LQR tracker and bicycle model the env
+   executes trajectories with (:meth:`bevenv.control.LQRTracker.simulate`), from the ego's
+   current state (its steering and acceleration estimated from its last two observed steps).
+3. **Scoring** against the forecast, with bevenv's nuPlan metric functions themselves over
+   the forecast horizon (3 s): the multipliers ``no_at_fault_collisions`` (nuPlan's collision
+   classification) and drivable area (every box corner within the lane half width plus
+   0.3 m of one of the route's lanes), and the weighted mean of ``progress`` (arc length
+   along the centerline over the best proposal's, weight 5), ``ttc_within_bound`` (nuPlan's
+   constant-velocity TTC, weight 5) and ``comfortable`` (nuPlan's comfort on the simulated
+   states, weight 2), PDM-Closed's weights. Multimodal forecasts are scored per joint mode
+   (every agent's m-th most likely mode; the ``max_modes`` most likely, weighted by their
+   mean probability) and the expected score is kept.
+4. The best proposal is executed (ties: the faster one).
+
+Without a forecast (the ``none`` control) the planner knows of no other vehicle. Where it
+departs from PDM-Closed: bevenv's route gives the ego's lane only, so the centerline is
+that lane's (no lane changes); drivable area is read from the route's lanes, not a map
+polygon; joint modes stand in for PDM's single constant-velocity forecast.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ...control import BicycleState, LQRTracker, steering_of_curvature, trajectory_to_ego, trajectory_to_world
+from ...eval.metrics.closed_loop import (
+    Collision,
+    box_corners,
+    collision_type,
+    drivable_area_compliance,
+    is_at_fault,
+    is_comfortable,
+    no_at_fault_collisions_score,
+    overlaps,
+    time_to_collision,
+    ttc_within_bound,
+)
+from ...planner import Planner, register_planner
+from ...types import FUTURE_STEPS, STEP_SECONDS, Forecast
+from .trajectory import (
+    HORIZON_STEPS,
+    LANE_HALF_WIDTH,
+    AgentFutures,
+    IDMParams,
+    Path,
+    current_agents,
+    idm_trajectory,
+    route_path,
+    speed_limit,
+)
+
+DEFAULT_AGENT_SIZE = (5.0, 2.0)
+
+
+@dataclass(frozen=True)
+class PDMConfig:
+    lateral_offsets: tuple[float, ...] = (-1.0, 0.0, 1.0)  # m, left positive
+    speed_factors: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)  # of the speed limit
+    max_modes: int = 3
+    idm: IDMParams = field(default_factory=IDMParams)
+    weights: tuple[tuple[str, float], ...] = (("progress", 5.0), ("ttc_within_bound", 5.0), ("comfortable", 2.0))
+
+
+@dataclass(frozen=True)
+class Proposal:
+    lateral_offset: float
+    speed_factor: float
+    trajectory: np.ndarray  # (40, 4) ego frame: what the planner would return
+    simulated: np.ndarray  # (41, 4) ego frame: what the tracker makes of it, from now
+    scores: dict[str, float]
+    score: float
+
+
+# ---------------------------------------------------------------------- forecasts
+def forecast_modes(observation: dict, forecast: Forecast, max_modes: int, steps: int = HORIZON_STEPS) -> tuple[list[AgentFutures], np.ndarray]:
+    """Joint modes (every agent's m-th most likely future, from now over ``steps``) and their weights."""
+    ids, xy, _, _, size = current_agents(observation)
+    size_of = {int(i): s for i, s in zip(ids, size)}
+    now_of = {int(i): p for i, p in zip(ids, xy)}
+    keep = [n for n, t in enumerate(forecast.track_ids) if int(t) in now_of and np.isfinite(forecast.trajectories[n]).all()]
+    if not keep:
+        return [], np.zeros(0)
+    traj = np.asarray(forecast.trajectories, np.float64)[keep]  # (N, K, F, 2)
+    prob = np.asarray(forecast.probabilities, np.float64)[keep]
+    order = np.argsort(-prob, axis=1, kind="stable")
+    traj = np.take_along_axis(traj, order[:, :, None, None], 1)
+    prob = np.take_along_axis(prob, order, 1)
+    track = np.asarray(forecast.track_ids)[keep]
+    now = np.array([now_of[int(t)] for t in track])
+    sizes = np.array([size_of.get(int(t), DEFAULT_AGENT_SIZE) for t in track], np.float64)
+    f = traj.shape[2]
+    # Past the forecast's end each mode goes on at its last velocity.
+    last_v = traj[:, :, -1] - (traj[:, :, -2] if f > 1 else now[:, None])
+    extra = np.arange(1, max(steps - f, 0) + 1)
+    tail = traj[:, :, -1:, :] + extra[None, None, :, None] * last_v[:, :, None, :]
+    full = np.concatenate([np.repeat(now[:, None, None], traj.shape[1], 1), traj, tail], axis=2)[:, :, :steps + 1]
+    m = min(max_modes, traj.shape[1])
+    weights = prob[:, :m].mean(axis=0)
+    weights = weights / weights.sum() if weights.sum() > 0 else np.full(m, 1.0 / m)
+    return [AgentFutures(full[:, k], sizes, track) for k in range(m)], weights
+
+
+# ---------------------------------------------------------------------- the ego now
+def ego_state(observation: dict) -> BicycleState:
+    """The ego's world state, its steering and acceleration estimated from the last two steps."""
+    pose = np.asarray(observation["ego_pose"], np.float64)
+    agents = observation["agents"]
+    vel = np.asarray(agents["velocity"], np.float64)[0]
+    heading = np.asarray(agents["heading"], np.float64)[0]
+    valid = np.asarray(agents["valid"])[0]
+    speed = float(np.linalg.norm(vel[-1]))
+    accel = steering = 0.0
+    if valid[-2:].all():
+        accel = (speed - float(np.linalg.norm(vel[-2]))) / STEP_SECONDS
+        # Ego-frame yaw turns the other way from highway-env's heading.
+        yaw_rate = -math.remainder(float(heading[-1] - heading[-2]), 2 * math.pi) / STEP_SECONDS
+        if speed > 0.5:
+            length = float(np.asarray(agents["size"], np.float64)[0, 0])
+            steering = steering_of_curvature(yaw_rate / speed, length)
+    return BicycleState(float(pose[0]), float(pose[1]), float(pose[2]), speed, steering, accel)
+
+
+# ---------------------------------------------------------------------- scoring
+def lane_offsets(observation: dict, xy: np.ndarray) -> np.ndarray:
+    """(..., ) distance (m) of points from the nearest valid lane of the route."""
+    route = observation.get("route")
+    lanes = [Path.from_points(route["paths"][i]) for i in range(3) if route is not None and route["valid"][i]]
+    if not lanes:
+        lanes = [route_path(observation)]
+    return np.min([lane.project(xy)[1] for lane in lanes], axis=0)
+
+
+def _collision_scores(ego: np.ndarray, ego_size: np.ndarray, futures: AgentFutures, multi_lane: np.ndarray,
+                      off_road: np.ndarray) -> tuple[float, float]:
+    """(no_at_fault_collisions, ttc_within_bound) of simulated ego rows (T, 4) against one joint mode."""
+    t = len(ego)
+    if len(futures.xy) == 0:
+        return 1.0, 1.0
+    oxy, oh, ov = futures.xy[:, :t].transpose(1, 0, 2), futures.heading[:, :t].T, futures.speed[:, :t].T
+    present = np.ones(oh.shape, bool)
+    hit = overlaps(ego[:, :2], ego[:, 2], ego_size, oxy, oh, futures.size, present)
+    collisions = []
+    for n in np.flatnonzero(hit.any(axis=0)):
+        k = int(np.argmax(hit[:, n]))
+        kind = collision_type(ego[k, :2], ego[k, 2], ego[k, 3], ego_size, oxy[k, n], oh[k, n], ov[k, n], futures.size[n])
+        collisions.append(Collision(k, int(n), kind, is_at_fault(kind, bool(multi_lane[k]), bool(off_road[k]))))
+    excluded = np.zeros(oh.shape, bool)
+    at_fault = np.zeros(t, bool)
+    for c in collisions:
+        excluded[c.step:, c.track] = True
+        at_fault[c.step] |= c.at_fault
+    ttc = time_to_collision(ego[:, :2], ego[:, 2], ego[:, 3], ego_size, oxy, oh, ov, futures.size, present,
+                            multi_lane | off_road, excluded, at_fault)
+    return no_at_fault_collisions_score(collisions), ttc_within_bound(ttc)
+
+
+def score_proposals(observation: dict, simulated: list[np.ndarray], centerline: Path, modes: list[AgentFutures],
+                    weights: np.ndarray, config: PDMConfig) -> list[tuple[dict[str, float], float]]:
+    """Each simulated proposal's metric scores and its PDM score (expected over the joint modes)."""
+    ego_size = np.asarray(observation["agents"]["size"], np.float64)[0]
+    horizon = FUTURE_STEPS + 1
+    progress = []
+    for sim in simulated:
+        s = centerline.project(sim[:, :2])[0]
+        progress.append(max(float(s[-1] - s[0]), 0.0))
+    best = max(max(progress), 1e-6)
+    out = []
+    for sim, prog in zip(simulated, progress):
+        corners = box_corners(sim[:, :2], sim[:, 2], ego_size[0], ego_size[1])  # (T, 4, 2)
+        off = np.maximum(lane_offsets(observation, corners) - LANE_HALF_WIDTH, 0.0)
+        centre_off = lane_offsets(observation, sim[:, :2])
+        multi_lane = centre_off + ego_size[1] / 2 > LANE_HALF_WIDTH
+        off_road = (off > 0.3).any(axis=1)
+        scores = {"drivable_area_compliance": drivable_area_compliance(off), "progress": prog / best,
+                  "comfortable": is_comfortable(sim[:, 2], sim[:, 3])}
+        expected = {"no_at_fault_collisions": 1.0, "ttc_within_bound": 1.0} if not modes else {
+            "no_at_fault_collisions": 0.0, "ttc_within_bound": 0.0}
+        for futures, w in zip(modes, weights):
+            collision, ttc = _collision_scores(sim[:horizon], ego_size, futures, multi_lane[:horizon], off_road[:horizon])
+            expected["no_at_fault_collisions"] += w * collision
+            expected["ttc_within_bound"] += w * ttc
+        scores.update(expected)
+        weighted = sum(w * scores[k] for k, w in config.weights) / sum(w for _, w in config.weights)
+        out.append((scores, scores["no_at_fault_collisions"] * scores["drivable_area_compliance"] * weighted))
+    return out
+
+
+@register_planner("pdm")
+class PDMPlanner(Planner):
+    name = "pdm"
+    action_mode = "trajectory"
+    uses_forecasts = True
+
+    def __init__(self, config: PDMConfig = PDMConfig()):
+        self.config = config
+        self.last_plan: list[Proposal] = []
+
+    def reset(self) -> None:
+        self.last_plan = []
+
+    def act(self, observation: dict, forecast: Forecast | None) -> np.ndarray:
+        """The best proposal's ego-frame trajectory (40 rows of x, y, heading, speed)."""
+        c = self.config
+        modes, weights = forecast_modes(observation, forecast, c.max_modes) if forecast is not None else ([], np.zeros(0))
+        leaders = modes[0] if modes else AgentFutures(np.zeros((0, HORIZON_STEPS + 1, 2)), np.zeros((0, 2)), np.zeros(0, np.int64))
+        centerline = route_path(observation)
+        limit = speed_limit(observation)
+        pose = np.asarray(observation["ego_pose"], np.float64)
+        state = ego_state(observation)
+        tracker = LQRTracker(float(np.asarray(observation["agents"]["size"], np.float64)[0, 0]))
+        candidates, simulated = [], []
+        for offset in c.lateral_offsets:
+            path = centerline.offset(offset)
+            for factor in c.speed_factors:
+                traj = idm_trajectory(observation, path, leaders, limit * factor, c.idm)
+                world = tracker.simulate(state, trajectory_to_world(traj, pose), HORIZON_STEPS)
+                candidates.append((offset, factor, traj))
+                simulated.append(trajectory_to_ego(world, pose))
+        scored = score_proposals(observation, simulated, centerline, modes, weights, c)
+        self.last_plan = [Proposal(o, f, traj, sim, scores, total)
+                          for (o, f, traj), sim, (scores, total) in zip(candidates, simulated, scored)]
+        best = max(self.last_plan, key=lambda p: (round(p.score, 9), p.speed_factor, -abs(p.lateral_offset)))
+        return best.trajectory

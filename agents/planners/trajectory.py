@@ -1,0 +1,240 @@
+"""What trajectory planners share: paths from the route, obstacles on them, IDM speed profiles.
+
+A trajectory planner (``action_mode = "trajectory"``) returns the ego-frame trajectory that
+``BevEnv(action="trajectory")`` executes through its tracker (:mod:`bevenv.control`). The
+pieces here build one the way nuPlan's IDM planner does: a path (a lane centerline of
+``obs["route"]``, optionally shifted sideways), the vehicles that block it (each agent's
+predicted positions over the horizon), and an IDM speed profile along it, its desired speed capped where the path curves
+(:meth:`Path.curve_speed_cap`).
+
+Above the desired speed the profile slows down with a 1 s time constant (IDM's free-road
+term would take many seconds to shed a speed-limit drop).
+
+**Blocking agents.** An agent counts when its predicted centre comes within half the ego's
+width plus half its own width plus a margin of the path. If it is on the path now, it is a
+leader at its arc position, moving at its speed along the path. If it only enters later
+(crossing or merging traffic), it is a leader at the arc position where it enters, moving
+at its along-path speed there, when it gets there before the ego could pass: the IDM then
+waits at the conflict point rather than racing the other vehicle through it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...control import MIN_TRAJECTORY_STEPS, TRAJECTORY_DT
+
+HORIZON_STEPS = MIN_TRAJECTORY_STEPS  # 4 s at 10 Hz
+DEFAULT_SPEED_LIMIT = 20.0  # m/s where the route has none
+LANE_HALF_WIDTH = 2.0  # m: highway-env's lanes are 4 m wide
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """IDM car following (PDM-Closed's settings: nuPlan's IDM with 1.5 m/s^2 acceleration)."""
+
+    max_accel: float = 1.5  # m/s^2
+    max_decel: float = 3.0  # m/s^2
+    headway_s: float = 1.5
+    min_gap_m: float = 1.0
+    exponent: float = 4.0
+    corridor_margin_m: float = 0.3  # beyond the two half widths, for a vehicle to block the path
+    max_lateral_accel: float = 2.0  # m/s^2 through curves (bevenv.town's comfortable curve speed)
+    curve_decel: float = 1.5  # m/s^2: how early the ego slows for a curve ahead
+    yield_margin_s: float = 1.0  # an agent entering the path this much after the ego arrives still blocks it
+
+
+@dataclass(frozen=True)
+class Path:
+    """A polyline (P, 2) in the ego frame with its arc length (P,)."""
+
+    xy: np.ndarray
+    arc: np.ndarray
+
+    @classmethod
+    def from_points(cls, points: np.ndarray) -> "Path":
+        pts = np.asarray(points, np.float64)
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+        keep = np.r_[True, np.diff(arc) > 1e-6]
+        return cls(pts[keep], arc[keep])
+
+    def offset(self, lateral_m: float) -> "Path":
+        """The path shifted ``lateral_m`` to its left (ego frame: x right, y forward)."""
+        if lateral_m == 0.0:
+            return self
+        tangent = np.gradient(self.xy, axis=0)
+        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+        left = np.stack([-tangent[:, 1], tangent[:, 0]], -1)
+        return Path.from_points(self.xy + lateral_m * left)
+
+    def sample(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(xy (..., 2), heading (...)) at arc lengths ``s``, continued straight past the end."""
+        s = np.asarray(s, np.float64)
+        xy = np.stack([np.interp(s, self.arc, self.xy[:, 0]), np.interp(s, self.arc, self.xy[:, 1])], -1)
+        d = np.diff(self.xy, axis=0)
+        seg_heading = np.arctan2(d[:, 1], d[:, 0])
+        i = np.clip(np.searchsorted(self.arc, s, side="right") - 1, 0, len(d) - 1)
+        beyond = s - self.arc[-1]
+        xy = np.where((beyond > 0)[..., None], self.xy[-1] + beyond[..., None] * np.stack(
+            [np.cos(seg_heading[-1]), np.sin(seg_heading[-1])], -1), xy)
+        return xy, seg_heading[i]
+
+    def curve_speed_cap(self, max_lateral_accel: float, decel: float, window_m: float = 5.0) -> np.ndarray:
+        """(P,) the speed at each path point that keeps every curve ahead, reached by braking
+        at ``decel``, within ``max_lateral_accel`` (curvature averaged over ``window_m``, as
+        the tracker rounds a kink between lanes)."""
+        d = np.diff(self.xy, axis=0)
+        heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        ds = np.diff(self.arc)
+        kappa = np.r_[0.0, np.diff(heading) / np.maximum((ds[1:] + ds[:-1]) / 2, 1e-6), 0.0]
+        width = max(int(round(window_m / max(float(np.median(ds)), 1e-3))), 1)
+        kappa = np.convolve(np.abs(kappa), np.ones(width) / width, mode="same")
+        cap = np.sqrt(max_lateral_accel / np.maximum(kappa, 1e-6))
+        # Reachable by braking: cap(s) <= sqrt(cap(s')^2 + 2 decel (s' - s)) for every s' >= s.
+        ahead = np.sqrt(cap[None, :] ** 2 + 2 * decel * np.maximum(self.arc[None, :] - self.arc[:, None], 0.0))
+        ahead = np.where(self.arc[None, :] >= self.arc[:, None], ahead, np.inf)
+        return ahead.min(axis=1)
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(arc length, unsigned distance) of each point's nearest foot on the path."""
+        p = np.asarray(points, np.float64)
+        a, seg = self.xy[:-1], np.diff(self.xy, axis=0)
+        length2 = np.maximum((seg**2).sum(-1), 1e-12)
+        t = np.clip(((p[..., None, :] - a) * seg).sum(-1) / length2, 0.0, 1.0)
+        foot = a + t[..., None] * seg
+        dist = np.linalg.norm(p[..., None, :] - foot, axis=-1)
+        i = np.argmin(dist, axis=-1)
+        s = np.take_along_axis(self.arc[:-1] + t * np.sqrt(length2), i[..., None], -1)[..., 0]
+        return s, np.take_along_axis(dist, i[..., None], -1)[..., 0]
+
+
+def route_path(observation: dict, lane: int = 1) -> Path | None:
+    """The ego's lane (1; 0 left, 2 right) of ``obs["route"]``, or straight ahead without one."""
+    route = observation.get("route")
+    if route is None or not bool(route["valid"][lane]):
+        if lane != 1:
+            return None
+        return Path.from_points(np.stack([np.zeros(129), np.arange(-4.0, 125.0)], -1))
+    return Path.from_points(route["paths"][lane])
+
+
+def speed_limit(observation: dict) -> float:
+    limit = float(observation.get("route", {}).get("speed_limit", np.nan))
+    return limit if np.isfinite(limit) and limit > 0 else DEFAULT_SPEED_LIMIT
+
+
+# ---------------------------------------------------------------------- agents
+@dataclass(frozen=True)
+class AgentFutures:
+    """N agents' predicted centres over the horizon, in the ego frame, with their sizes."""
+
+    xy: np.ndarray  # (N, T + 1, 2): now, then every 0.1 s
+    size: np.ndarray  # (N, 2) length, width
+    track_ids: np.ndarray  # (N,)
+
+    @property
+    def heading(self) -> np.ndarray:
+        """(N, T + 1) headings from the motion (the last known one where they stand still)."""
+        d = np.diff(self.xy, axis=1)
+        h = np.arctan2(d[..., 1], d[..., 0])
+        h = np.concatenate([h[:, :1], h], axis=1)
+        return h
+
+    @property
+    def speed(self) -> np.ndarray:
+        d = np.linalg.norm(np.diff(self.xy, axis=1), axis=-1) / TRAJECTORY_DT
+        return np.concatenate([d[:, :1], d], axis=1)
+
+
+def current_agents(observation: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(track ids, xy, velocity, heading, size) of the valid non-ego agents now, ego frame."""
+    agents = observation["agents"]
+    valid = np.asarray(agents["valid"])[:, -1] & (np.asarray(agents["track_ids"]) >= 0)
+    valid[0] = False  # row 0 is the ego
+    idx = np.flatnonzero(valid)
+    return (np.asarray(agents["track_ids"])[idx], np.asarray(agents["xy"], np.float64)[idx, -1],
+            np.asarray(agents["velocity"], np.float64)[idx, -1], np.asarray(agents["heading"], np.float64)[idx, -1],
+            np.asarray(agents["size"], np.float64)[idx])
+
+
+def constant_velocity_futures(observation: dict, steps: int = HORIZON_STEPS) -> AgentFutures:
+    """Every observed agent continued at its current velocity (the privileged present)."""
+    ids, xy, vel, _, size = current_agents(observation)
+    t = np.arange(steps + 1) * TRAJECTORY_DT
+    return AgentFutures(xy[:, None] + t[None, :, None] * vel[:, None], size, ids)
+
+
+# ---------------------------------------------------------------------- IDM
+def blocking_leaders(path: Path, futures: AgentFutures, ego_s: float, ego_speed: float, ego_width: float,
+                     params: IDMParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(arc position, along-path speed, length) of each agent that blocks the path ahead."""
+    if len(futures.xy) == 0:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    s, dist = path.project(futures.xy)  # (N, T + 1)
+    on = dist < (ego_width + futures.size[:, 1, None]) / 2 + params.corridor_margin_m
+    ahead = s > ego_s
+    entering = on & ahead
+    first = np.argmax(entering, axis=1)
+    blocks = entering.any(axis=1)
+    n = np.arange(len(s))
+    s_at = s[n, first]
+    # The agent's speed along the path where it is on it (its arc rate over the next step).
+    nxt = np.minimum(first + 1, s.shape[1] - 1)
+    v_along = np.where(nxt > first, (s[n, nxt] - s_at) / TRAJECTORY_DT, 0.0)
+    arrive_agent = first * TRAJECTORY_DT
+    arrive_ego = (s_at - ego_s) / max(ego_speed, 1.0)
+    later = first > 0
+    blocks &= ~later | (arrive_agent < arrive_ego + params.yield_margin_s)
+    return s_at[blocks], np.maximum(v_along[blocks], 0.0), futures.size[blocks, 0]
+
+
+def idm_profile(speed: float, ego_s: float, ego_length: float, target_speed: float, leader_s: np.ndarray,
+                leader_v: np.ndarray, leader_length: np.ndarray, params: IDMParams, cap: tuple[np.ndarray, np.ndarray] | None = None,
+                steps: int = HORIZON_STEPS) -> tuple[np.ndarray, np.ndarray]:
+    """(arc positions, speeds) at t = 0.1 ... steps * 0.1 s of IDM behind constant-speed leaders,
+    its desired speed capped by ``cap`` (arc lengths, speed caps) where given."""
+    s, v = float(ego_s), float(speed)
+    lead_s = np.asarray(leader_s, np.float64).copy()
+    lead_v = np.asarray(leader_v, np.float64)
+    half = (np.asarray(leader_length, np.float64) + ego_length) / 2
+    positions, speeds = np.zeros(steps), np.zeros(steps)
+    for k in range(steps):
+        target = max(min(target_speed, float(np.interp(s, *cap))) if cap is not None else target_speed, 0.1)
+        # Above the desired speed (a lower limit ahead, a start above it) IDM's free-road term
+        # would only creep down to it; close the excess with a 1 s time constant instead.
+        accel = params.max_accel * (1.0 - (v / target) ** params.exponent) if v <= target else -(v - target) / 1.0
+        gaps = lead_s - half - s
+        ahead = gaps > -half  # a leader still in front of the ego's centre
+        if ahead.any():
+            j = int(np.argmin(np.where(ahead, gaps, np.inf)))
+            gap = max(gaps[j], 0.1)
+            dv = v - lead_v[j]
+            desired = params.min_gap_m + max(0.0, v * params.headway_s + v * dv / (2 * np.sqrt(params.max_accel * params.max_decel)))
+            accel -= params.max_accel * (desired / gap) ** 2
+        accel = float(np.clip(accel, -params.max_decel, params.max_accel))
+        accel = max(accel, -v / TRAJECTORY_DT)
+        s += v * TRAJECTORY_DT + 0.5 * accel * TRAJECTORY_DT**2
+        v += accel * TRAJECTORY_DT
+        lead_s += lead_v * TRAJECTORY_DT
+        positions[k], speeds[k] = s, v
+    return positions, speeds
+
+
+def path_trajectory(path: Path, positions: np.ndarray, speeds: np.ndarray) -> np.ndarray:
+    """(steps, 4) ego-frame rows (x, y, heading, speed) along ``path`` at the arc positions."""
+    xy, heading = path.sample(positions)
+    return np.c_[xy, heading, speeds]
+
+
+def idm_trajectory(observation: dict, path: Path, futures: AgentFutures, target_speed: float,
+                   params: IDMParams = IDMParams()) -> np.ndarray:
+    """The IDM trajectory along ``path`` behind the agents that block it (ego-frame rows)."""
+    ego_len, ego_width = (float(v) for v in np.asarray(observation["agents"]["size"], np.float64)[0])
+    speed = float(np.linalg.norm(np.asarray(observation["agents"]["velocity"], np.float64)[0, -1]))
+    ego_s = float(path.project(np.zeros(2))[0])
+    lead = blocking_leaders(path, futures, ego_s, speed, ego_width, params)
+    cap = (path.arc, path.curve_speed_cap(params.max_lateral_accel, params.curve_decel))
+    positions, speeds = idm_profile(speed, ego_s, ego_len, target_speed, *lead, params, cap)
+    return path_trajectory(path, positions, speeds)

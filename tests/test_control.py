@@ -1,0 +1,240 @@
+"""The two-stage controller, the trajectory action, and the trajectory planners."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+from highway_env.road.lane import StraightLane
+from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.kinematics import Vehicle
+
+from bevenv.agents.planners import PDMPlanner, ReferencePlanner, RouteProvider, straight_route
+from bevenv.agents.planners.trajectory import IDMParams, Path, idm_profile
+from bevenv.control import (
+    BicycleState,
+    ControlLimits,
+    LQRTracker,
+    bicycle_step,
+    check_trajectory,
+    curvature_of_steering,
+    steering_of_curvature,
+    trajectory_to_ego,
+    trajectory_to_world,
+)
+from bevenv.env import BevEnv
+from bevenv.types import Forecast
+
+L = 5.0
+
+
+def _circle_reference(state: BicycleState, radius: float, speed: float, n: int = 40) -> np.ndarray:
+    """World rows along the circle through the origin (centre (0, radius)), from the state's angle on."""
+    angle = math.atan2(state.x, radius - state.y)
+    a = angle + speed * 0.1 * np.arange(1, n + 1) / radius
+    return np.stack([radius * np.sin(a), radius - radius * np.cos(a), a, np.full(n, speed)], -1)
+
+
+def test_bicycle_step_is_highway_envs_vehicle_step():
+    road = Road(RoadNetwork.straight_road_network(1), np_random=np.random.default_rng(0))
+    v = Vehicle(road, [3.0, 1.0], heading=0.2, speed=12.0)
+    state = BicycleState(3.0, 1.0, 0.2, 12.0)
+    for accel, steer in [(1.0, 0.1), (-2.0, -0.3), (0.5, 0.0)]:
+        v.act({"acceleration": accel, "steering": steer})
+        v.step(0.1)
+        state = bicycle_step(state, accel, steer, v.LENGTH)
+        assert (state.x, state.y, state.heading, state.speed) == pytest.approx((*v.position, v.heading, v.speed), abs=1e-12)
+
+
+def test_steering_and_curvature_are_inverse():
+    for kappa in (-0.1, -0.01, 0.0, 0.02, 0.15):
+        assert curvature_of_steering(steering_of_curvature(kappa, L), L) == pytest.approx(kappa)
+
+
+def test_tracker_holds_a_circle_and_a_line_within_its_limits():
+    tracker, limits = LQRTracker(L), ControlLimits()
+    radius, speed = 30.0, 10.0
+    state, prev = BicycleState(0.0, 0.0, 0.0, speed), None
+    errors = []
+    for _ in range(300):
+        accel, steer = tracker.control(state, _circle_reference(state, radius, speed))
+        assert abs(steer) <= limits.max_steering_angle + 1e-12
+        assert abs(steer - state.steering) <= limits.max_steering_rate * 0.1 + 1e-12
+        assert abs(accel - state.acceleration) <= limits.max_jerk * 0.1 + 1e-12
+        state = bicycle_step(state, accel, steer, L)
+        errors.append(math.hypot(state.x, state.y - radius) - radius)
+    assert abs(errors[-1]) < 0.1 and max(abs(e) for e in errors) < 0.3
+    assert state.steering == pytest.approx(steering_of_curvature(1 / radius, L), abs=0.01)
+    # 1 m beside a straight line at 10 m/s, then a speed step to 15 m/s.
+    state = BicycleState(0.0, 1.0, 0.0, 10.0)
+    for k in range(80):
+        target = 15.0 if k >= 20 else 10.0
+        line = np.stack([state.x + target * 0.1 * np.arange(1, 41), np.zeros(40), np.zeros(40), np.full(40, target)], -1)
+        accel, steer = tracker.control(state, line)
+        assert abs(accel) <= limits.max_acceleration
+        state = bicycle_step(state, accel, steer, L)
+    assert abs(state.y) < 0.05 and state.speed == pytest.approx(15.0, abs=0.3)
+
+
+def test_tracker_stops_without_reversing():
+    tracker = LQRTracker(L)
+    state = BicycleState(0.0, 0.0, 0.0, 2.0)
+    for _ in range(60):
+        stop = np.stack([np.full(40, 3.0), np.zeros(40), np.zeros(40), np.zeros(40)], -1)
+        accel, steer = tracker.control(state, stop)
+        state = bicycle_step(state, accel, steer, L)
+        assert state.speed >= 0.0
+    assert state.speed < 0.05
+
+
+def test_trajectory_frames_round_trip_and_checks():
+    rng = np.random.default_rng(0)
+    traj = np.c_[rng.normal(size=(40, 2)) * 5, rng.uniform(-3, 3, 40), rng.uniform(0, 20, 40)]
+    pose = np.array([10.0, -3.0, 0.7])
+    back = trajectory_to_ego(trajectory_to_world(traj, pose), pose)
+    assert back[:, :2] == pytest.approx(traj[:, :2])
+    assert np.abs(np.angle(np.exp(1j * (back[:, 2] - traj[:, 2])))).max() < 1e-9
+    # Straight ahead in the ego frame (heading pi/2) is the ego's world heading.
+    ahead = trajectory_to_world(np.array([[0.0, 1.0, math.pi / 2, 5.0]]), pose)
+    assert ahead[0, :2] == pytest.approx(pose[:2] + [math.cos(0.7), math.sin(0.7)])
+    assert ahead[0, 2] == pytest.approx(0.7)
+    with pytest.raises(ValueError, match="N >= 40"):
+        check_trajectory(np.zeros((39, 4)))
+    with pytest.raises(ValueError, match="shape"):
+        check_trajectory(np.zeros((40, 3)))
+    with pytest.raises(ValueError, match="non-finite"):
+        check_trajectory(np.full((40, 4), np.nan))
+    with pytest.raises(ValueError, match="not numeric"):
+        check_trajectory("fast")
+
+
+def _straight_plan(speed: float, n: int = 40) -> np.ndarray:
+    y = speed * 0.1 * np.arange(1, n + 1)
+    return np.stack([np.zeros(n), y, np.full(n, math.pi / 2), np.full(n, speed)], -1)
+
+
+def test_env_executes_trajectories_and_rejects_malformed_ones():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = BevEnv("Highway", action="trajectory", cameras=["CAM_FRONT"], image_size=(32, 16))
+        obs, _ = env.reset(seed=3)
+        v0 = env.simulator.vehicle.speed
+        target = v0 + 2.0
+        for _ in range(40):
+            obs, *_ = env.step(_straight_plan(target, 45))
+        assert env.simulator.vehicle.speed == pytest.approx(target, abs=0.2)
+        assert abs(env.simulator.vehicle.action["steering"]) < 0.02
+        with pytest.raises(ValueError, match="action space is Box"):
+            env.step(np.zeros((10, 4)))
+        with pytest.raises(ValueError, match="action must be one of"):
+            BevEnv("Highway", action="trajectories")
+    env.close()
+
+
+def test_trajectory_env_is_deterministic():
+    def run():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env = BevEnv("Roundabout", action="trajectory", cameras=["CAM_FRONT"], image_size=(32, 16))
+            obs, _ = env.reset(seed=5)
+            planner, routes = ReferencePlanner(), RouteProvider()
+            poses = []
+            for _ in range(15):
+                obs, *_ = env.step(planner.act({**obs, "route": routes(env)}, None))
+                poses.append(obs["ego_pose"].copy())
+            env.close()
+            return np.array(poses)
+
+    assert np.array_equal(run(), run())
+
+
+def test_roundabout_route_stays_on_the_lanes_across_the_gaps():
+    # highway-env's roundabout entries end, and its exits begin, ~5.6 m from the ring lane
+    # they join; the route bridges along the ring instead of cutting the chord.
+    from bevenv import frames
+    from bevenv.agents.planners.route import _project
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = BevEnv("Roundabout", action="trajectory", cameras=["CAM_FRONT"], image_size=(32, 16))
+        env.reset(seed=0)
+        provider = RouteProvider()
+        path = provider(env)["paths"][1].astype(np.float64)
+        ego = env.simulator.vehicle
+        world = frames.apply(frames.ego_to_world_matrix(ego.position, ego.heading), path)
+        lanes = list(provider._lanes.values())
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    assert steps.max() < 1.05
+    off_lane = [min(_project(c, a, p)[1] for c, a in lanes) for p in world]
+    assert max(off_lane) < 2.2  # within a lane's half width (2 m) of some lane centre everywhere
+    env.close()
+
+
+# ---------------------------------------------------------------------- planners
+def _observation(others: list[tuple[float, float, float]]) -> dict:
+    """The ego at 10 m/s heading forward (ego frame), others as (x, y, forward speed)."""
+    n, t = 1 + len(others), 20
+    xy = np.zeros((n, t, 2))
+    velocity = np.zeros((n, t, 2))
+    velocity[0, :, 1] = 10.0
+    for i, (x, y, v) in enumerate(others, start=1):
+        xy[i, :, 0], xy[i, :, 1] = x, y + v * 0.1 * (np.arange(t) - t + 1)
+        velocity[i, :, 1] = v
+    agents = {"track_ids": np.arange(n), "xy": xy, "heading": np.full((n, t), math.pi / 2), "velocity": velocity,
+              "size": np.tile([5.0, 2.0], (n, 1)), "valid": np.ones((n, t), bool)}
+    route = {**straight_route(), "speed_limit": 15.0}
+    return {"agents": agents, "ego_pose": np.array([0.0, 0.0, 0.0]), "route": route}
+
+
+def _cv_forecast(obs: dict) -> Forecast:
+    n = len(obs["agents"]["track_ids"]) - 1
+    t = 0.1 * np.arange(1, 31)
+    traj = obs["agents"]["xy"][1:, -1, None] + t[None, :, None] * obs["agents"]["velocity"][1:, -1, None]
+    return Forecast(np.arange(1, n + 1), traj[:, None], np.ones((n, 1)))
+
+
+def test_idm_profile_stops_behind_a_standing_leader():
+    params = IDMParams()
+    s, v = idm_profile(10.0, 0.0, 5.0, 15.0, np.array([30.0]), np.array([0.0]), np.array([5.0]), params, steps=200)
+    assert v[-1] < 0.05 and 30.0 - 5.0 - s[-1] > params.min_gap_m * 0.9
+    assert np.all(np.diff(s) >= -1e-9)
+    free_s, free_v = idm_profile(10.0, 0.0, 5.0, 15.0, np.zeros(0), np.zeros(0), np.zeros(0), params, steps=200)
+    assert free_v[-1] == pytest.approx(15.0, abs=0.3)
+
+
+def test_curve_speed_cap_slows_for_a_bend():
+    theta = np.linspace(0, math.pi / 2, 40)
+    bend = np.r_[np.stack([np.zeros(50), np.arange(-50.0, 0.0)], -1), np.stack([20 - 20 * np.cos(theta), 20 * np.sin(theta)], -1)]
+    cap = Path.from_points(bend).curve_speed_cap(2.0, 1.5)
+    assert cap[-10] == pytest.approx(math.sqrt(2.0 * 20), rel=0.1)  # v^2 / r = 2 m/s^2 on the 20 m arc
+    assert cap[0] > cap[-10]  # reached by braking from the straight before it
+
+
+def test_reference_follows_the_lane_and_brakes_for_a_stopped_car():
+    planner = ReferencePlanner()
+    free = planner.act(_observation([]), None)
+    assert free.shape == (40, 4) and np.abs(free[:, 0]).max() < 1e-6
+    assert free[-1, 3] > 10.0  # accelerating towards the 15 m/s limit
+    blocked = planner.act(_observation([(0.0, 25.0, 0.0)]), None)
+    assert blocked[-1, 3] < 5.0 and blocked[-1, 1] < 25.0 - 5.0
+    # A car in the next lane does not block the ego's.
+    beside = planner.act(_observation([(4.0, 25.0, 0.0)]), None)
+    assert beside[-1, 3] == pytest.approx(free[-1, 3])
+
+
+def test_pdm_stops_for_a_forecast_car_and_needs_forecasts_to_see_it():
+    obs = _observation([(0.0, 30.0, 0.0)])
+    planner = PDMPlanner()
+    plan = planner.act(obs, _cv_forecast(obs))
+    best = max(planner.last_plan, key=lambda p: (p.score, p.speed_factor))
+    assert len(planner.last_plan) == 15 and plan is best.trajectory
+    assert best.scores["no_at_fault_collisions"] == 1.0 and best.lateral_offset == 0.0
+    assert plan[-1, 3] < 5.0 and plan[-1, 1] < 30.0 - 5.0
+    # The simulated proposal (tracker + bicycle, jerk-limited: it stops later than the plan)
+    # still stops short of the car's rear bumper.
+    assert best.simulated[-1, 3] < 5.0 and best.simulated[-1, 1] + 2.5 < 30.0 - 2.5
+    blind = planner.act(obs, None)  # no forecasts: nothing to stop for, the fastest proposal wins
+    assert max(planner.last_plan, key=lambda p: p.score).speed_factor == 1.0
+    assert blind[-1, 3] > 10.0
