@@ -40,7 +40,7 @@ bound on longitudinal jerk, 4.13 m/s^3, which a ramp at the bound itself would b
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -120,66 +120,91 @@ def trajectory_to_ego(trajectory: np.ndarray, ego_pose: np.ndarray) -> np.ndarra
 
 
 # ---------------------------------------------------------------------- motion model
-def curvature_of_steering(steering: float, wheelbase: float) -> float:
-    """Path curvature (1/m) of highway-env's bicycle at this steering angle."""
-    return math.sin(math.atan(0.5 * math.tan(steering))) / (wheelbase / 2)
+def curvature_of_steering(steering, wheelbase: float):
+    """Path curvature (1/m) of highway-env's bicycle at this steering angle (arrays broadcast)."""
+    return np.sin(np.arctan(0.5 * np.tan(steering))) / (wheelbase / 2)
 
 
-def steering_of_curvature(curvature: float, wheelbase: float) -> float:
+def steering_of_curvature(curvature, wheelbase: float):
     """Inverse of :func:`curvature_of_steering` (clipped to what the model can turn)."""
-    sin_beta = float(np.clip(curvature * wheelbase / 2, -0.999, 0.999))
-    return math.atan(2.0 * math.tan(math.asin(sin_beta)))
+    sin_beta = np.clip(np.asarray(curvature, np.float64) * wheelbase / 2, -0.999, 0.999)
+    out = np.arctan(2.0 * np.tan(np.arcsin(sin_beta)))
+    return float(out) if out.ndim == 0 else out
 
 
-def bicycle_step(state: BicycleState, acceleration: float, steering: float, wheelbase: float,
-                 dt: float = TRAJECTORY_DT) -> BicycleState:
-    """One step of highway-env's ``Vehicle.step``: position, then heading, then speed."""
-    beta = math.atan(0.5 * math.tan(steering))
-    x = state.x + state.speed * math.cos(state.heading + beta) * dt
-    y = state.y + state.speed * math.sin(state.heading + beta) * dt
-    heading = state.heading + state.speed * math.sin(beta) / (wheelbase / 2) * dt
+def bicycle_step(state: BicycleState, acceleration, steering, wheelbase: float, dt: float = TRAJECTORY_DT) -> BicycleState:
+    """One step of highway-env's ``Vehicle.step``: position, then heading, then speed. The
+    state's fields may be floats or equal-shaped arrays (a batch of vehicles)."""
+    beta = np.arctan(0.5 * np.tan(steering))
+    x = state.x + state.speed * np.cos(state.heading + beta) * dt
+    y = state.y + state.speed * np.sin(state.heading + beta) * dt
+    heading = state.heading + state.speed * np.sin(beta) / (wheelbase / 2) * dt
     return BicycleState(x, y, heading, state.speed + acceleration * dt, steering, acceleration)
 
 
 # ---------------------------------------------------------------------- the tracker
-def _path_errors(state: BicycleState, xy: np.ndarray, heading: np.ndarray) -> tuple[float, float, float]:
-    """(lateral error, heading error, arc length of the projection) of the state against the
-    path through ``xy``; the first segment extends backwards (the path starts 0.1 s ahead)."""
-    p = np.array([state.x, state.y])
-    seg = np.diff(xy, axis=0)
-    length = np.linalg.norm(seg, axis=1)
+def _interp_rows(q: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    """``np.interp`` row by row: (P,) or (P, K) queries into (P, M) increasing abscissae."""
+    q = np.asarray(q, np.float64)
+    flat = q.reshape(len(q), -1)
+    m = xp.shape[1]
+    if m == 1:
+        return np.broadcast_to(fp[:, :1], flat.shape).reshape(q.shape).copy()
+    i = np.clip((xp[:, None, :] <= flat[:, :, None]).sum(axis=2) - 1, 0, m - 2)
+    x0, x1 = np.take_along_axis(xp, i, 1), np.take_along_axis(xp, i + 1, 1)
+    f0, f1 = np.take_along_axis(fp, i, 1), np.take_along_axis(fp, i + 1, 1)
+    w = np.clip((flat - x0) / np.maximum(x1 - x0, 1e-12), 0.0, 1.0)
+    return (f0 + w * (f1 - f0)).reshape(q.shape)
+
+
+def _path_errors(x: np.ndarray, y: np.ndarray, heading: np.ndarray, traj: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(lateral error, heading error, arc length of the foot), each (P,), of P poses against
+    their paths (P, M, 4) rows; the first segment extends backwards (a path starts 0.1 s ahead)."""
+    xy, hp = traj[..., :2], traj[..., 2]
+    p = np.stack([x, y], -1)
+    seg = np.diff(xy, axis=1)
+    length = np.linalg.norm(seg, axis=-1)
     ok = length > 1e-6
-    if not ok.any():  # a standing trajectory: errors against its single pose
-        h = float(heading[0])
-        d = p - xy[0]
-        return float(-math.sin(h) * d[0] + math.cos(h) * d[1]), float(frames.wrap_angle(state.heading - h)), 0.0
-    seg, length, starts = seg[ok], length[ok], xy[:-1][ok]
-    h0, h1 = heading[:-1][ok], heading[1:][ok]
-    t = np.einsum("ij,ij->i", p - starts, seg) / length**2
-    t[1:] = np.clip(t[1:], 0.0, 1.0)
-    t[0] = min(t[0], 1.0)
-    foot = starts + t[:, None] * seg
-    i = int(np.argmin(np.linalg.norm(foot - p, axis=1)))
-    tangent = seg[i] / length[i]
+    t = ((p[:, None] - xy[:, :-1]) * seg).sum(-1) / np.maximum(length, 1e-6) ** 2
+    t[:, 1:] = np.clip(t[:, 1:], 0.0, 1.0)
+    t[:, 0] = np.minimum(t[:, 0], 1.0)
+    t = np.where(ok, t, 0.0)
+    foot = xy[:, :-1] + t[..., None] * seg
+    dist = np.where(ok, np.linalg.norm(foot - p[:, None], axis=-1), np.inf)
+    i = np.argmin(dist, axis=1)  # 0 for a standing path: its first pose
+    rows = np.arange(len(x))
+    ti, li = t[rows, i], np.maximum(length[rows, i], 1e-12)
+    tangent = np.where(ok[rows, i, None], seg[rows, i] / li[:, None],
+                       np.stack([np.cos(hp[:, 0]), np.sin(hp[:, 0])], -1))
     # The rows' headings, interpolated (extrapolated before the first row): a chord's
     # direction would lead a curve's tangent by half the chord's turn.
-    h = float(h0[i] + t[i] * frames.wrap_angle(h1[i] - h0[i]))
-    d = p - foot[i]
-    s = float(np.r_[0.0, np.cumsum(length)][i] + t[i] * length[i])
-    return float(-tangent[1] * d[0] + tangent[0] * d[1]), float(frames.wrap_angle(state.heading - h)), s
+    h = hp[rows, i] + ti * frames.wrap_angle(hp[rows, i + 1] - hp[rows, i])
+    d = p - foot[rows, i]
+    cum = np.concatenate([np.zeros((len(x), 1)), np.cumsum(length, axis=1)], axis=1)
+    s = cum[rows, i] + ti * length[rows, i]
+    return -tangent[:, 1] * d[:, 0] + tangent[:, 0] * d[:, 1], frames.wrap_angle(heading - h), s
 
 
-def _path_curvature(xy: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(arc length, curvature) at each path row, from the rows' headings."""
-    ds = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    dh = frames.wrap_angle(np.diff(heading))
+def _path_curvature(traj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(arc length, curvature), each (P, M - 1), at the middle of each path segment."""
+    ds = np.linalg.norm(np.diff(traj[..., :2], axis=1), axis=-1)
+    dh = frames.wrap_angle(np.diff(traj[..., 2], axis=1))
     kappa = np.where(ds > 1e-3, dh / np.maximum(ds, 1e-3), 0.0)
-    s = np.r_[0.0, np.cumsum(ds)]
-    return s[:-1] + ds / 2, kappa
+    s = np.concatenate([np.zeros((len(ds), 1)), np.cumsum(ds, axis=1)], axis=1)
+    return s[:, :-1] + ds / 2, kappa
+
+
+def _batch(state: BicycleState) -> BicycleState:
+    return BicycleState(*(np.atleast_1d(np.asarray(getattr(state, f), np.float64)) for f in
+                          ("x", "y", "heading", "speed", "steering", "acceleration")))
 
 
 class LQRTracker:
-    """Turns a world-frame trajectory into this step's (acceleration, steering) command."""
+    """Turns a world-frame trajectory into this step's (acceleration, steering) command.
+
+    :meth:`control` takes one state and one (N, 4) trajectory; :meth:`control_batch` and
+    :meth:`simulate_batch` take P of each at once (a state of (P,) arrays, (P, N, 4) rows).
+    """
 
     def __init__(self, wheelbase: float, limits: ControlLimits = ControlLimits(), gains: TrackerGains = TrackerGains(),
                  dt: float = TRAJECTORY_DT):
@@ -187,70 +212,79 @@ class LQRTracker:
             raise ValueError(f"wheelbase must be positive, got {wheelbase}")
         self.wheelbase, self.limits, self.gains, self.dt = float(wheelbase), limits, gains, dt
 
-    def longitudinal(self, state: BicycleState, trajectory: np.ndarray) -> float:
+    def longitudinal(self, state: BicycleState, traj: np.ndarray) -> np.ndarray:
         g, lim = self.gains, self.limits
         horizon = g.horizon_steps * self.dt
-        times = np.r_[0.0, (np.arange(len(trajectory)) + 1) * self.dt]
-        v_ref = float(np.interp(horizon, times, np.r_[state.speed, trajectory[:, 3]]))
+        p = len(traj)
+        times = np.broadcast_to((np.arange(traj.shape[1]) + 1) * self.dt, traj.shape[:2])
+        at_horizon = np.full(p, horizon)
+        v_ref = _interp_rows(at_horizon, np.c_[np.zeros(p), times], np.c_[state.speed, traj[..., 3]])
         # Where the plan wants the ego at the horizon, along the path from the ego's foot on it.
-        _, _, s0 = _path_errors(state, trajectory[:, :2], trajectory[:, 2])
-        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(trajectory[:, :2], axis=0), axis=1))]
-        s_ref = float(np.interp(horizon, times[1:], arc)) - s0
+        _, _, s0 = _path_errors(state.x, state.y, state.heading, traj)
+        arc = np.concatenate([np.zeros((p, 1)), np.cumsum(np.linalg.norm(np.diff(traj[..., :2], axis=1), axis=-1), axis=1)], 1)
+        s_ref = _interp_rows(at_horizon, times, arc) - s0
         e_v = state.speed - v_ref
         e_s = state.speed * horizon - s_ref
         # argmin_a q_v (e_v + a T)^2 + q_s (e_s + a T^2 / 2)^2 + r a^2
         accel = -(2 * g.q_speed * horizon * e_v + g.q_position * horizon**2 * e_s) / (
             2 * g.q_speed * horizon**2 + g.q_position * horizon**4 / 2 + 2 * g.r_accel)
         step = lim.max_jerk * self.dt
-        accel = float(np.clip(accel, state.acceleration - step, state.acceleration + step))
-        accel = float(np.clip(accel, -lim.max_acceleration, lim.max_acceleration))
-        return max(accel, -state.speed / self.dt)  # stop, do not reverse
+        accel = np.clip(accel, state.acceleration - step, state.acceleration + step)
+        accel = np.clip(accel, -lim.max_acceleration, lim.max_acceleration)
+        return np.maximum(accel, -state.speed / self.dt)  # stop, do not reverse
 
-    def lateral(self, state: BicycleState, trajectory: np.ndarray) -> float:
+    def lateral(self, state: BicycleState, traj: np.ndarray) -> np.ndarray:
         g, lim, dt, L = self.gains, self.limits, self.dt, self.wheelbase
-        xy, heading = trajectory[:, :2], trajectory[:, 2]
         # highway-env's bicycle moves along heading + slip angle (Euler steps: the chord of a
         # step turns half the step's yaw less): track that course, not the heading.
-        beta = math.atan(0.5 * math.tan(state.steering))
-        course = replace(state, heading=state.heading + beta - state.speed * math.sin(beta) / L * dt)
-        e_lat, e_head, s0 = _path_errors(course, xy, heading)
-        s_mid, kappa = _path_curvature(xy, heading)
-        v = max(state.speed, 0.5)  # the errors still respond (slowly) near standstill
+        beta = np.arctan(0.5 * np.tan(state.steering))
+        course = state.heading + beta - state.speed * np.sin(beta) / L * dt
+        e_lat, e_head, s0 = _path_errors(state.x, state.y, course, traj)
+        s_mid, kappa = _path_curvature(traj)
+        v = np.maximum(state.speed, 0.5)  # the errors still respond (slowly) near standstill
         curvature = curvature_of_steering(state.steering, L)
         slope = (curvature_of_steering(state.steering + 1e-4, L) - curvature_of_steering(state.steering - 1e-4, L)) / 2e-4
         # The errors over the horizon are affine in the held steering rate u: e = c + d u.
-        c = np.zeros(2)
-        d = np.zeros(2)
-        c[:] = e_lat, e_head
-        cost_cc = cost_cd = cost_dd = 0.0
-        q = np.array([g.q_lateral, g.q_heading])
-        for k in range(g.horizon_steps):
-            ref = float(np.interp(s0 + v * k * dt, s_mid, kappa)) if len(kappa) else 0.0
+        c_lat, c_head = e_lat, e_head
+        d_lat = d_head = np.zeros_like(e_lat)
+        cost_cd = cost_dd = 0.0
+        steps = np.arange(g.horizon_steps)
+        refs = _interp_rows(s0[:, None] + v[:, None] * steps * dt, s_mid, kappa)  # (P, horizon)
+        for k in steps:
+            ref = refs[:, k]
             held = (k + 1) * dt  # the steering over step k is steering + u (k + 1) dt
-            c = np.array([c[0] + v * dt * c[1], c[1] + v * dt * (curvature - ref)])
-            d = np.array([d[0] + v * dt * d[1], d[1] + v * dt * slope * held])
-            cost_cc += float(q @ (c * c))
-            cost_cd += float(q @ (c * d))
-            cost_dd += float(q @ (d * d))
-        u = -cost_cd / (cost_dd + g.r_steering_rate)
-        u = float(np.clip(u, -lim.max_steering_rate, lim.max_steering_rate))
-        return float(np.clip(state.steering + u * dt, -lim.max_steering_angle, lim.max_steering_angle))
+            c_lat, c_head = c_lat + v * dt * c_head, c_head + v * dt * (curvature - ref)
+            d_lat, d_head = d_lat + v * dt * d_head, d_head + v * dt * slope * held
+            cost_cd = cost_cd + g.q_lateral * c_lat * d_lat + g.q_heading * c_head * d_head
+            cost_dd = cost_dd + g.q_lateral * d_lat**2 + g.q_heading * d_head**2
+        u = np.clip(-cost_cd / (cost_dd + g.r_steering_rate), -lim.max_steering_rate, lim.max_steering_rate)
+        return np.clip(state.steering + u * dt, -lim.max_steering_angle, lim.max_steering_angle)
+
+    def control_batch(self, state: BicycleState, trajectories: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(P,) accelerations and steering angles for P states and (P, N, 4) world trajectories."""
+        return self.longitudinal(state, trajectories), self.lateral(state, trajectories)
 
     def control(self, state: BicycleState, trajectory: np.ndarray) -> tuple[float, float]:
         """(acceleration m/s^2, steering rad) for the next step, within the limits."""
-        return self.longitudinal(state, trajectory), self.lateral(state, trajectory)
+        accel, steering = self.control_batch(_batch(state), np.asarray(trajectory, np.float64)[None])
+        return float(accel[0]), float(steering[0])
+
+    def simulate_batch(self, state: BicycleState, trajectories: np.ndarray, steps: int) -> np.ndarray:
+        """(P, steps + 1, 4) world rows (x, y, heading, speed) of bicycles tracking P (fixed)
+        trajectories from ``state`` (one state, or (P,) arrays): what the env would do with
+        each, replanning aside."""
+        traj = np.asarray(trajectories, np.float64)
+        p = len(traj)
+        state = BicycleState(*(np.broadcast_to(np.asarray(getattr(state, f), np.float64), (p,)).copy()
+                               for f in ("x", "y", "heading", "speed", "steering", "acceleration")))
+        out = [np.stack([state.x, state.y, state.heading, state.speed], -1)]
+        for k in range(steps):
+            rest = traj[:, min(k, traj.shape[1] - 2):]  # the plan from now on: rows already passed dropped
+            accel, steering = self.control_batch(state, rest)
+            state = bicycle_step(state, accel, steering, self.wheelbase, self.dt)
+            out.append(np.stack([state.x, state.y, state.heading, state.speed], -1))
+        return np.stack(out, axis=1)
 
     def simulate(self, state: BicycleState, trajectory: np.ndarray, steps: int) -> np.ndarray:
-        """(steps + 1, 4) world rows (x, y, heading, speed) of the bicycle tracking the
-        (fixed) trajectory from ``state``: what the env would do with it, replanning aside."""
-        out = [state.as_row()]
-        times = (np.arange(len(trajectory)) + 1) * self.dt
-        for k in range(steps):
-            # The rest of the plan from now on: drop the rows already passed.
-            rest = trajectory[times > (k + 0.5) * self.dt]
-            if len(rest) < 2:
-                rest = trajectory[-2:]
-            accel, steering = self.control(state, rest)
-            state = bicycle_step(state, accel, steering, self.wheelbase, self.dt)
-            out.append(state.as_row())
-        return np.array(out)
+        """(steps + 1, 4) world rows of the bicycle tracking one (fixed) trajectory."""
+        return self.simulate_batch(state, np.asarray(trajectory, np.float64)[None], steps)[0]

@@ -13,7 +13,7 @@ Every step, as PDM-Closed does:
 3. **Scoring** against the forecast, with bevenv's nuPlan metric functions themselves over
    the forecast horizon (3 s): the multipliers ``no_at_fault_collisions`` (nuPlan's collision
    classification) and drivable area (every box corner within the lane half width plus
-   0.3 m of one of the route's lanes), and the weighted mean of ``progress`` (arc length
+   0.3 m of one of the route's three lanes), and the weighted mean of ``progress`` (arc length
    along the centerline over the best proposal's, weight 5), ``ttc_within_bound`` (nuPlan's
    constant-velocity TTC, weight 5) and ``comfortable`` (nuPlan's comfort on the simulated
    states, weight 2), PDM-Closed's weights. Multimodal forecasts are scored per joint mode
@@ -39,13 +39,13 @@ from ...eval.metrics.closed_loop import (
     Collision,
     box_corners,
     collision_type,
+    MAX_VIOLATION_M,
     drivable_area_compliance,
     is_at_fault,
     is_comfortable,
     no_at_fault_collisions_score,
     overlaps,
     time_to_collision,
-    ttc_within_bound,
 )
 from ...planner import Planner, register_planner
 from ...types import FUTURE_STEPS, STEP_SECONDS, Forecast
@@ -56,7 +56,7 @@ from .trajectory import (
     IDMParams,
     Path,
     current_agents,
-    idm_trajectory,
+    idm_trajectories,
     route_path,
     speed_limit,
 )
@@ -133,65 +133,95 @@ def ego_state(observation: dict) -> BicycleState:
 
 
 # ---------------------------------------------------------------------- scoring
-def lane_offsets(observation: dict, xy: np.ndarray) -> np.ndarray:
-    """(..., ) distance (m) of points from the nearest valid lane of the route."""
+def lane_distances(observation: dict, xy: np.ndarray) -> np.ndarray:
+    """(3, ...) distance (m) of points from each route lane [left, ego's, right] (inf where
+    the lane is missing), over the lanes' stretch near the points."""
     route = observation.get("route")
-    lanes = [Path.from_points(route["paths"][i]) for i in range(3) if route is not None and route["valid"][i]]
-    if not lanes:
-        lanes = [route_path(observation)]
-    return np.min([lane.project(xy)[1] for lane in lanes], axis=0)
+    lo, hi = xy.reshape(-1, 2).min(axis=0) - 5.0, xy.reshape(-1, 2).max(axis=0) + 5.0
+    out = np.full((3, *xy.shape[:-1]), np.inf)
+    for i in range(3):
+        lane = route_path(observation) if route is None and i == 1 else (
+            Path.from_points(route["paths"][i]) if route is not None and route["valid"][i] else None)
+        if lane is None:
+            continue
+        near = np.flatnonzero(((lane.xy >= lo) & (lane.xy <= hi)).all(axis=1))
+        if len(near) == 0:
+            continue
+        a, b = max(near[0] - 1, 0), min(near[-1] + 2, len(lane.xy))
+        if b - a >= 2:
+            out[i] = Path.from_points(lane.xy[a:b]).project(xy)[1]
+    return out
 
 
-def _collision_scores(ego: np.ndarray, ego_size: np.ndarray, futures: AgentFutures, multi_lane: np.ndarray,
-                      off_road: np.ndarray) -> tuple[float, float]:
-    """(no_at_fault_collisions, ttc_within_bound) of simulated ego rows (T, 4) against one joint mode."""
-    t = len(ego)
-    if len(futures.xy) == 0:
-        return 1.0, 1.0
-    oxy, oh, ov = futures.xy[:, :t].transpose(1, 0, 2), futures.heading[:, :t].T, futures.speed[:, :t].T
-    present = np.ones(oh.shape, bool)
-    hit = overlaps(ego[:, :2], ego[:, 2], ego_size, oxy, oh, futures.size, present)
-    collisions = []
+def _at_fault_collisions(ego: np.ndarray, ego_size: np.ndarray, futures: AgentFutures, hit: np.ndarray,
+                         multi_lane: np.ndarray, off_road: np.ndarray) -> list[Collision]:
+    """nuPlan-classified first contacts of one simulated ego (T, 4) with one joint mode."""
+    out = []
     for n in np.flatnonzero(hit.any(axis=0)):
         k = int(np.argmax(hit[:, n]))
-        kind = collision_type(ego[k, :2], ego[k, 2], ego[k, 3], ego_size, oxy[k, n], oh[k, n], ov[k, n], futures.size[n])
-        collisions.append(Collision(k, int(n), kind, is_at_fault(kind, bool(multi_lane[k]), bool(off_road[k]))))
-    excluded = np.zeros(oh.shape, bool)
-    at_fault = np.zeros(t, bool)
-    for c in collisions:
-        excluded[c.step:, c.track] = True
-        at_fault[c.step] |= c.at_fault
-    ttc = time_to_collision(ego[:, :2], ego[:, 2], ego[:, 3], ego_size, oxy, oh, ov, futures.size, present,
-                            multi_lane | off_road, excluded, at_fault)
-    return no_at_fault_collisions_score(collisions), ttc_within_bound(ttc)
+        kind = collision_type(ego[k, :2], ego[k, 2], ego[k, 3], ego_size, futures.xy[n, k], futures.heading[n, k],
+                              futures.speed[n, k], futures.size[n])
+        out.append(Collision(k, int(n), kind, is_at_fault(kind, bool(multi_lane[k]), bool(off_road[k]))))
+    return out
 
 
-def score_proposals(observation: dict, simulated: list[np.ndarray], centerline: Path, modes: list[AgentFutures],
+def collision_and_ttc_scores(sims: np.ndarray, ego_size: np.ndarray, modes: list[AgentFutures], multi_lane: np.ndarray,
+                             off_road: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P, M) ``no_at_fault_collisions`` and ``ttc_within_bound`` of P simulated egos (P, T, 4)
+    against M joint modes; every (proposal, mode, step) is one row of nuPlan's TTC."""
+    p, t = sims.shape[:2]
+    m = len(modes)
+    n = len(modes[0].xy)
+    oxy = np.stack([f.xy[:, :t] for f in modes]).transpose(0, 2, 1, 3)  # (M, T, N, 2)
+    oh = np.stack([f.heading[:, :t] for f in modes]).transpose(0, 2, 1)
+    ov = np.stack([f.speed[:, :t] for f in modes]).transpose(0, 2, 1)
+    size = modes[0].size
+    ego = np.broadcast_to(sims[:, None], (p, m, t, 4)).reshape(p * m * t, 4)
+    o_xy = np.broadcast_to(oxy[None], (p, m, t, n, 2)).reshape(p * m * t, n, 2)
+    o_h = np.broadcast_to(oh[None], (p, m, t, n)).reshape(p * m * t, n)
+    o_v = np.broadcast_to(ov[None], (p, m, t, n)).reshape(p * m * t, n)
+    present = np.ones(o_h.shape, bool)
+    hit = overlaps(ego[:, :2], ego[:, 2], ego_size, o_xy, o_h, size, present).reshape(p, m, t, n)
+    collision = np.ones((p, m))
+    excluded = np.zeros((p, m, t, n), bool)
+    at_fault = np.zeros((p, m, t), bool)
+    for i, j in zip(*np.nonzero(hit.any(axis=(2, 3)))):
+        found = _at_fault_collisions(sims[i], ego_size, modes[j], hit[i, j], multi_lane[i], off_road[i])
+        collision[i, j] = no_at_fault_collisions_score(found)
+        for c in found:
+            excluded[i, j, c.step:, c.track] = True
+            at_fault[i, j, c.step] |= c.at_fault
+    scope = np.broadcast_to((multi_lane | off_road)[:, None], (p, m, t)).reshape(-1)
+    ttc = time_to_collision(ego[:, :2], ego[:, 2], ego[:, 3], ego_size, o_xy, o_h, o_v, size, present, scope,
+                            excluded.reshape(p * m * t, n), at_fault.reshape(-1)).reshape(p, m, t)
+    ttc_ok = (ttc.min(axis=2) >= 0.95).astype(np.float64)  # ttc_within_bound per (proposal, mode)
+    return collision, ttc_ok
+
+
+def score_proposals(observation: dict, simulated: np.ndarray, centerline: Path, modes: list[AgentFutures],
                     weights: np.ndarray, config: PDMConfig) -> list[tuple[dict[str, float], float]]:
-    """Each simulated proposal's metric scores and its PDM score (expected over the joint modes)."""
+    """Each simulated proposal's (P, T, 4) metric scores and its PDM score (expected over the joint modes)."""
     ego_size = np.asarray(observation["agents"]["size"], np.float64)[0]
+    s = centerline.project(simulated[..., :2])[0]
+    progress = np.maximum(s[:, -1] - s[:, 0], 0.0)
+    corners = box_corners(simulated[..., :2], simulated[..., 2], ego_size[0], ego_size[1])  # (P, T, 4, 2)
+    distances = lane_distances(observation, corners)
+    off = np.maximum(distances.min(axis=0) - LANE_HALF_WIDTH, 0.0)
+    multi_lane = (distances[1] > LANE_HALF_WIDTH).any(axis=-1)  # the box straddles its lane's edge
+    off_road = (off > MAX_VIOLATION_M).any(axis=-1)
+    comfortable = is_comfortable(simulated[..., 2], simulated[..., 3])
     horizon = FUTURE_STEPS + 1
-    progress = []
-    for sim in simulated:
-        s = centerline.project(sim[:, :2])[0]
-        progress.append(max(float(s[-1] - s[0]), 0.0))
-    best = max(max(progress), 1e-6)
+    if modes and len(modes[0].xy):
+        collision, ttc = collision_and_ttc_scores(simulated[:, :horizon], ego_size, modes, multi_lane[:, :horizon],
+                                                  off_road[:, :horizon])
+        collision, ttc = collision @ weights, ttc @ weights
+    else:
+        collision, ttc = np.ones(len(simulated)), np.ones(len(simulated))
     out = []
-    for sim, prog in zip(simulated, progress):
-        corners = box_corners(sim[:, :2], sim[:, 2], ego_size[0], ego_size[1])  # (T, 4, 2)
-        off = np.maximum(lane_offsets(observation, corners) - LANE_HALF_WIDTH, 0.0)
-        centre_off = lane_offsets(observation, sim[:, :2])
-        multi_lane = centre_off + ego_size[1] / 2 > LANE_HALF_WIDTH
-        off_road = (off > 0.3).any(axis=1)
-        scores = {"drivable_area_compliance": drivable_area_compliance(off), "progress": prog / best,
-                  "comfortable": is_comfortable(sim[:, 2], sim[:, 3])}
-        expected = {"no_at_fault_collisions": 1.0, "ttc_within_bound": 1.0} if not modes else {
-            "no_at_fault_collisions": 0.0, "ttc_within_bound": 0.0}
-        for futures, w in zip(modes, weights):
-            collision, ttc = _collision_scores(sim[:horizon], ego_size, futures, multi_lane[:horizon], off_road[:horizon])
-            expected["no_at_fault_collisions"] += w * collision
-            expected["ttc_within_bound"] += w * ttc
-        scores.update(expected)
+    for i in range(len(simulated)):
+        scores = {"no_at_fault_collisions": float(collision[i]), "drivable_area_compliance": drivable_area_compliance(off[i]),
+                  "progress": float(progress[i] / max(progress.max(), 1e-6)), "ttc_within_bound": float(ttc[i]),
+                  "comfortable": float(comfortable[i])}
         weighted = sum(w * scores[k] for k, w in config.weights) / sum(w for _, w in config.weights)
         out.append((scores, scores["no_at_fault_collisions"] * scores["drivable_area_compliance"] * weighted))
     return out
@@ -220,14 +250,13 @@ class PDMPlanner(Planner):
         pose = np.asarray(observation["ego_pose"], np.float64)
         state = ego_state(observation)
         tracker = LQRTracker(float(np.asarray(observation["agents"]["size"], np.float64)[0, 0]))
-        candidates, simulated = [], []
+        candidates = []
         for offset in c.lateral_offsets:
             path = centerline.offset(offset)
-            for factor in c.speed_factors:
-                traj = idm_trajectory(observation, path, leaders, limit * factor, c.idm)
-                world = tracker.simulate(state, trajectory_to_world(traj, pose), HORIZON_STEPS)
+            for factor, traj in zip(c.speed_factors, idm_trajectories(observation, path, leaders, [limit * f for f in c.speed_factors], c.idm)):
                 candidates.append((offset, factor, traj))
-                simulated.append(trajectory_to_ego(world, pose))
+        world = np.stack([trajectory_to_world(traj, pose) for _, _, traj in candidates])
+        simulated = np.stack([trajectory_to_ego(w, pose) for w in tracker.simulate_batch(state, world, HORIZON_STEPS)])
         scored = score_proposals(observation, simulated, centerline, modes, weights, c)
         self.last_plan = [Proposal(o, f, traj, sim, scores, total)
                           for (o, f, traj), sim, (scores, total) in zip(candidates, simulated, scored)]

@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ...control import MIN_TRAJECTORY_STEPS, TRAJECTORY_DT
 
@@ -98,16 +99,23 @@ class Path:
         return ahead.min(axis=1)
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(arc length, unsigned distance) of each point's nearest foot on the path."""
+        """(arc length, unsigned distance) of each point's foot on the path: on one of the two
+        segments around its nearest vertex (exact for paths sampled finer than their curves)."""
         p = np.asarray(points, np.float64)
-        a, seg = self.xy[:-1], np.diff(self.xy, axis=0)
-        length2 = np.maximum((seg**2).sum(-1), 1e-12)
-        t = np.clip(((p[..., None, :] - a) * seg).sum(-1) / length2, 0.0, 1.0)
-        foot = a + t[..., None] * seg
-        dist = np.linalg.norm(p[..., None, :] - foot, axis=-1)
-        i = np.argmin(dist, axis=-1)
-        s = np.take_along_axis(self.arc[:-1] + t * np.sqrt(length2), i[..., None], -1)[..., 0]
-        return s, np.take_along_axis(dist, i[..., None], -1)[..., 0]
+        flat = p.reshape(-1, 2)
+        if len(self.xy) < 2:
+            return np.zeros(p.shape[:-1]), np.linalg.norm(p - self.xy[0], axis=-1)
+        _, nearest = cKDTree(self.xy).query(flat)
+        best_s, best_d = np.zeros(len(flat)), np.full(len(flat), np.inf)
+        for j in (np.clip(nearest - 1, 0, len(self.xy) - 2), np.clip(nearest, 0, len(self.xy) - 2)):
+            a, seg = self.xy[j], self.xy[j + 1] - self.xy[j]
+            length2 = np.maximum((seg**2).sum(-1), 1e-12)
+            t = np.clip(((flat - a) * seg).sum(-1) / length2, 0.0, 1.0)
+            d = np.linalg.norm(a + t[:, None] * seg - flat, axis=-1)
+            better = d < best_d
+            best_d = np.where(better, d, best_d)
+            best_s = np.where(better, self.arc[j] + t * np.sqrt(length2), best_s)
+        return best_s.reshape(p.shape[:-1]), best_d.reshape(p.shape[:-1])
 
 
 def route_path(observation: dict, lane: int = 1) -> Path | None:
@@ -228,13 +236,19 @@ def path_trajectory(path: Path, positions: np.ndarray, speeds: np.ndarray) -> np
     return np.c_[xy, heading, speeds]
 
 
-def idm_trajectory(observation: dict, path: Path, futures: AgentFutures, target_speed: float,
-                   params: IDMParams = IDMParams()) -> np.ndarray:
-    """The IDM trajectory along ``path`` behind the agents that block it (ego-frame rows)."""
+def idm_trajectories(observation: dict, path: Path, futures: AgentFutures, target_speeds: list[float],
+                     params: IDMParams = IDMParams()) -> list[np.ndarray]:
+    """IDM trajectories along ``path`` behind the agents that block it, one per desired
+    speed (ego-frame rows); the path's leaders and curve caps are found once for all."""
     ego_len, ego_width = (float(v) for v in np.asarray(observation["agents"]["size"], np.float64)[0])
     speed = float(np.linalg.norm(np.asarray(observation["agents"]["velocity"], np.float64)[0, -1]))
     ego_s = float(path.project(np.zeros(2))[0])
     lead = blocking_leaders(path, futures, ego_s, speed, ego_width, params)
     cap = (path.arc, path.curve_speed_cap(params.max_lateral_accel, params.curve_decel))
-    positions, speeds = idm_profile(speed, ego_s, ego_len, target_speed, *lead, params, cap)
-    return path_trajectory(path, positions, speeds)
+    return [path_trajectory(path, *idm_profile(speed, ego_s, ego_len, target, *lead, params, cap)) for target in target_speeds]
+
+
+def idm_trajectory(observation: dict, path: Path, futures: AgentFutures, target_speed: float,
+                   params: IDMParams = IDMParams()) -> np.ndarray:
+    """The IDM trajectory along ``path`` behind the agents that block it (ego-frame rows)."""
+    return idm_trajectories(observation, path, futures, [target_speed], params)[0]

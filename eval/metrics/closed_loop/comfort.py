@@ -59,30 +59,30 @@ BOUNDS: dict[str, tuple[float, float]] = {
 
 
 def savgol(y: np.ndarray, window: int, order: int, deriv: int = 0, dt: float = 1.0) -> np.ndarray:
-    """nuPlan's Savitzky-Golay step: the window cut to the series' length (and the order
-    below the window, which nuPlan would reject, for series under four samples)."""
+    """nuPlan's Savitzky-Golay step along the last axis: the window cut to the series' length
+    (and the order below the window, which nuPlan would reject, for series under four samples)."""
     y = np.asarray(y, np.float64)
-    window = min(window, len(y))
+    window = min(window, y.shape[-1])
     order = min(order, window - 1)
     if deriv > order:
         return np.zeros_like(y)
-    return np.round(savgol_filter(y, window, order, deriv=deriv, delta=dt), DECIMALS)
+    return np.round(savgol_filter(y, window, order, deriv=deriv, delta=dt, axis=-1), DECIMALS)
 
 
 def state_accelerations(heading: np.ndarray, speed: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """(lon, lat) acceleration the ego state carries at each step: what moved it there."""
-    heading = np.unwrap(np.asarray(heading, np.float64))
+    """(lon, lat) acceleration the ego state carries at each step (last axis): what moved it there."""
+    heading = np.unwrap(np.asarray(heading, np.float64), axis=-1)
     speed = np.asarray(speed, np.float64)
-    if len(speed) < 2:
+    if speed.shape[-1] < 2:
         return np.zeros_like(speed), np.zeros_like(speed)
-    lon = np.diff(speed) / dt
-    lat = speed[1:] * np.diff(heading) / dt
-    return np.r_[lon[0], lon], np.r_[lat[0], lat]
+    lon = np.diff(speed, axis=-1) / dt
+    lat = speed[..., 1:] * np.diff(heading, axis=-1) / dt
+    return np.concatenate([lon[..., :1], lon], -1), np.concatenate([lat[..., :1], lat], -1)
 
 
 def comfort_signals(heading: np.ndarray, speed: np.ndarray, dt: float = 0.1) -> dict[str, np.ndarray]:
-    """(T,) time series of the six signals nuPlan bounds, named as :data:`SIGNALS`."""
-    heading = np.unwrap(np.asarray(heading, np.float64))
+    """Time series (along the last axis) of the six signals nuPlan bounds, named as :data:`SIGNALS`."""
+    heading = np.unwrap(np.asarray(heading, np.float64), axis=-1)
     lon, lat = state_accelerations(heading, speed, dt)
     lon_s = savgol(lon, ACCEL_WINDOW, ACCEL_ORDER)
     mag_s = savgol(np.hypot(lon, lat), ACCEL_WINDOW, ACCEL_ORDER)
@@ -96,14 +96,18 @@ def comfort_signals(heading: np.ndarray, speed: np.ndarray, dt: float = 0.1) -> 
     }
 
 
-def comfort_violations(heading: np.ndarray, speed: np.ndarray, dt: float = 0.1) -> dict[str, bool]:
-    """Which of nuPlan's six bounds the episode breaks (a sample on a bound breaks it)."""
-    if len(speed) < 2:
-        return {k: False for k in SIGNALS}
+def comfort_violations(heading: np.ndarray, speed: np.ndarray, dt: float = 0.1) -> dict[str, bool | np.ndarray]:
+    """Which of nuPlan's six bounds the episode breaks (a sample on a bound breaks it); for
+    (..., T) inputs, one bool per leading index."""
+    speed = np.asarray(speed, np.float64)
+    if speed.shape[-1] < 2:
+        return {k: (False if speed.ndim == 1 else np.zeros(speed.shape[:-1], bool)) for k in SIGNALS}
     sig = comfort_signals(heading, speed, dt)
-    return {k: bool(not np.all((sig[k] > lo) & (sig[k] < hi))) for k, (lo, hi) in BOUNDS.items()}
+    broken = {k: ~np.all((sig[k] > lo) & (sig[k] < hi), axis=-1) for k, (lo, hi) in BOUNDS.items()}
+    return {k: bool(v) if np.ndim(v) == 0 else v for k, v in broken.items()}
 
 
-def is_comfortable(heading: np.ndarray, speed: np.ndarray, dt: float = 0.1) -> float:
-    """1.0 if no bound is broken, else 0.0."""
-    return float(not any(comfort_violations(heading, speed, dt).values()))
+def is_comfortable(heading: np.ndarray, speed: np.ndarray, dt: float = 0.1) -> float | np.ndarray:
+    """1.0 if no bound is broken, else 0.0 (one per leading index for (..., T) inputs)."""
+    broken = np.any(np.stack([np.asarray(v) for v in comfort_violations(heading, speed, dt).values()]), axis=0)
+    return float(not broken) if np.ndim(broken) == 0 else (~broken).astype(np.float64)
