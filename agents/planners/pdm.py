@@ -8,10 +8,11 @@ Every step, as PDM-Closed does:
    ``speed_factors`` (0.2 ... 1.0) of the speed limit, behind the vehicles the most likely
    forecast mode puts on that path (15 proposals of 4 s).
 2. **Simulation**: each proposal is tracked by the same LQR tracker and bicycle model the env
-   executes trajectories with (:meth:`bevenv.control.LQRTracker.simulate`), from the ego's
-   current state (its steering and acceleration estimated from its last two observed steps).
+   executes trajectories with (:meth:`bevenv.control.LQRTracker.simulate_batch`) over the
+   forecast horizon (3 s; PDM-Closed simulates its 4 s), from the ego's current state (its
+   steering and acceleration estimated from its last two observed steps).
 3. **Scoring** against the forecast, with bevenv's nuPlan metric functions themselves over
-   the forecast horizon (3 s): the multipliers ``no_at_fault_collisions`` (nuPlan's collision
+   the simulated 3 s: the multipliers ``no_at_fault_collisions`` (nuPlan's collision
    classification) and drivable area (every box corner within the lane half width plus
    0.3 m of one of the route's three lanes), and the weighted mean of ``progress`` (arc length
    along the centerline over the best proposal's, weight 5), ``ttc_within_bound`` (nuPlan's
@@ -19,12 +20,16 @@ Every step, as PDM-Closed does:
    states, weight 2), PDM-Closed's weights. Multimodal forecasts are scored per joint mode
    (every agent's m-th most likely mode; the ``max_modes`` most likely, weighted by their
    mean probability) and the expected score is kept.
-4. The best proposal is executed (ties: the faster one).
+4. The best proposal is executed (ties: the one whose expected first at-fault collision
+   comes latest, then the faster one).
 
 Without a forecast (the ``none`` control) the planner knows of no other vehicle. Where it
-departs from PDM-Closed: bevenv's route gives the ego's lane only, so the centerline is
+departs from PDM-Closed: bevenv's forecasts stop at the 30 m BEV range, so the IDM also
+follows a phantom vehicle at that range moving at half the speed limit (whatever lies
+beyond could be that slow; PDM-Closed sees every track nuPlan has); bevenv's route gives the ego's lane only, so the centerline is
 that lane's (no lane changes); drivable area is read from the route's lanes, not a map
-polygon; joint modes stand in for PDM's single constant-velocity forecast.
+polygon; joint modes stand in for PDM's single constant-velocity forecast; the proposals
+are simulated for 3 s, not 4.
 """
 
 from __future__ import annotations
@@ -69,6 +74,10 @@ class PDMConfig:
     lateral_offsets: tuple[float, ...] = (-1.0, 0.0, 1.0)  # m, left positive
     speed_factors: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)  # of the speed limit
     max_modes: int = 3
+    # bevenv's forecasts cover the BEV range (30 m ahead); past it the planner assumes a
+    # vehicle at this share of the speed limit, as it cannot rule one out.
+    sensing_range_m: float = 30.0
+    phantom_speed_factor: float = 0.5
     idm: IDMParams = field(default_factory=IDMParams)
     weights: tuple[tuple[str, float], ...] = (("progress", 5.0), ("ttc_within_bound", 5.0), ("comfortable", 2.0))
 
@@ -166,9 +175,10 @@ def _at_fault_collisions(ego: np.ndarray, ego_size: np.ndarray, futures: AgentFu
 
 
 def collision_and_ttc_scores(sims: np.ndarray, ego_size: np.ndarray, modes: list[AgentFutures], multi_lane: np.ndarray,
-                             off_road: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(P, M) ``no_at_fault_collisions`` and ``ttc_within_bound`` of P simulated egos (P, T, 4)
-    against M joint modes; every (proposal, mode, step) is one row of nuPlan's TTC."""
+                             off_road: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(P, M) ``no_at_fault_collisions``, ``ttc_within_bound`` and the step of the first
+    at-fault collision (T without one) of P simulated egos (P, T, 4) against M joint modes;
+    every (proposal, mode, step) is one row of nuPlan's TTC."""
     p, t = sims.shape[:2]
     m = len(modes)
     n = len(modes[0].xy)
@@ -195,7 +205,8 @@ def collision_and_ttc_scores(sims: np.ndarray, ego_size: np.ndarray, modes: list
     ttc = time_to_collision(ego[:, :2], ego[:, 2], ego[:, 3], ego_size, o_xy, o_h, o_v, size, present, scope,
                             excluded.reshape(p * m * t, n), at_fault.reshape(-1)).reshape(p, m, t)
     ttc_ok = (ttc.min(axis=2) >= 0.95).astype(np.float64)  # ttc_within_bound per (proposal, mode)
-    return collision, ttc_ok
+    first = np.where(at_fault.any(axis=2), np.argmax(at_fault, axis=2), t).astype(np.float64)
+    return collision, ttc_ok, first
 
 
 def score_proposals(observation: dict, simulated: np.ndarray, centerline: Path, modes: list[AgentFutures],
@@ -212,19 +223,25 @@ def score_proposals(observation: dict, simulated: np.ndarray, centerline: Path, 
     comfortable = is_comfortable(simulated[..., 2], simulated[..., 3])
     horizon = FUTURE_STEPS + 1
     if modes and len(modes[0].xy):
-        collision, ttc = collision_and_ttc_scores(simulated[:, :horizon], ego_size, modes, multi_lane[:, :horizon],
-                                                  off_road[:, :horizon])
-        collision, ttc = collision @ weights, ttc @ weights
+        collision, ttc, first = collision_and_ttc_scores(simulated[:, :horizon], ego_size, modes, multi_lane[:, :horizon],
+                                                         off_road[:, :horizon])
+        collision, ttc, first = collision @ weights, ttc @ weights, first @ weights
     else:
-        collision, ttc = np.ones(len(simulated)), np.ones(len(simulated))
+        collision, ttc, first = np.ones(len(simulated)), np.ones(len(simulated)), np.full(len(simulated), float(horizon))
     out = []
     for i in range(len(simulated)):
         scores = {"no_at_fault_collisions": float(collision[i]), "drivable_area_compliance": drivable_area_compliance(off[i]),
                   "progress": float(progress[i] / max(progress.max(), 1e-6)), "ttc_within_bound": float(ttc[i]),
-                  "comfortable": float(comfortable[i])}
+                  "comfortable": float(comfortable[i]), "collision_free_s": float(first[i]) * STEP_SECONDS}
         weighted = sum(w * scores[k] for k, w in config.weights) / sum(w for _, w in config.weights)
         out.append((scores, scores["no_at_fault_collisions"] * scores["drivable_area_compliance"] * weighted))
     return out
+
+
+def rank(p: Proposal) -> tuple:
+    """Best score; among equals (every proposal colliding, say) the one that collides latest,
+    then the faster and the more central."""
+    return round(p.score, 9), round(p.scores["collision_free_s"], 6), p.speed_factor, -abs(p.lateral_offset)
 
 
 @register_planner("pdm")
@@ -253,12 +270,14 @@ class PDMPlanner(Planner):
         candidates = []
         for offset in c.lateral_offsets:
             path = centerline.offset(offset)
-            for factor, traj in zip(c.speed_factors, idm_trajectories(observation, path, leaders, [limit * f for f in c.speed_factors], c.idm)):
+            phantom = (c.sensing_range_m, c.phantom_speed_factor * limit) if forecast is not None else None
+            trajs = idm_trajectories(observation, path, leaders, [limit * f for f in c.speed_factors], c.idm, phantom)
+            for factor, traj in zip(c.speed_factors, trajs):
                 candidates.append((offset, factor, traj))
         world = np.stack([trajectory_to_world(traj, pose) for _, _, traj in candidates])
-        simulated = np.stack([trajectory_to_ego(w, pose) for w in tracker.simulate_batch(state, world, HORIZON_STEPS)])
+        simulated = np.stack([trajectory_to_ego(w, pose) for w in tracker.simulate_batch(state, world, FUTURE_STEPS)])
         scored = score_proposals(observation, simulated, centerline, modes, weights, c)
         self.last_plan = [Proposal(o, f, traj, sim, scores, total)
                           for (o, f, traj), sim, (scores, total) in zip(candidates, simulated, scored)]
-        best = max(self.last_plan, key=lambda p: (round(p.score, 9), p.speed_factor, -abs(p.lateral_offset)))
+        best = max(self.last_plan, key=rank)
         return best.trajectory

@@ -237,13 +237,17 @@ def path_trajectory(path: Path, positions: np.ndarray, speeds: np.ndarray) -> np
 
 
 def idm_trajectories(observation: dict, path: Path, futures: AgentFutures, target_speeds: list[float],
-                     params: IDMParams = IDMParams()) -> list[np.ndarray]:
+                     params: IDMParams = IDMParams(), phantom: tuple[float, float] | None = None) -> list[np.ndarray]:
     """IDM trajectories along ``path`` behind the agents that block it, one per desired
-    speed (ego-frame rows); the path's leaders and curve caps are found once for all."""
+    speed (ego-frame rows); the path's leaders and curve caps are found once for all.
+    ``phantom`` = (distance ahead, speed) adds a leader the ego cannot see past (the edge of
+    what its forecasts cover)."""
     ego_len, ego_width = (float(v) for v in np.asarray(observation["agents"]["size"], np.float64)[0])
     speed = float(np.linalg.norm(np.asarray(observation["agents"]["velocity"], np.float64)[0, -1]))
     ego_s = float(path.project(np.zeros(2))[0])
     lead = blocking_leaders(path, futures, ego_s, speed, ego_width, params)
+    if phantom is not None:
+        lead = tuple(np.r_[a, b] for a, b in zip(lead, (ego_s + phantom[0], phantom[1], 0.0)))
     cap = (path.arc, path.curve_speed_cap(params.max_lateral_accel, params.curve_decel))
     return [path_trajectory(path, *idm_profile(speed, ego_s, ego_len, target, *lead, params, cap)) for target in target_speeds]
 
