@@ -153,3 +153,15 @@ def test_a_perception_module_in_front_of_the_predictor(tmp_path):
     assert "encode" in rec["timings_ms"]
     with pytest.raises(ValueError, match="needs a perception"):
         evaluate_closed_loop(["Highway"], ["lane_following"], out=tmp_path / "x", map_source="perception")
+
+
+def test_paired_difference_by_seed():
+    rec = lambda scenario, seed, planner, value: {"scenario": scenario, "seed": seed, "planner": planner,
+                                                 "metrics": {"score": value}}
+    records = [rec("A", 0, "x", 1.0), rec("A", 1, "x", 0.5), rec("A", 2, "x", 0.0), rec("B", 0, "x", float("nan")),
+               rec("A", 0, "y", 0.5), rec("A", 1, "y", 0.5), rec("A", 2, "y", 0.5), rec("B", 0, "y", 1.0),
+               rec("A", 3, "y", 1.0)]
+    d = closed_loop.paired_difference(records, "score", {"planner": "x"}, {"planner": "y"})
+    # Pairs: A0 +0.5, A1 0, A2 -0.5 (B0 is NaN on x, A3 has no x): mean 0, sd 0.5, t(2) = 4.303.
+    assert d.n_pairs == 3 and d.mean == pytest.approx(0.0)
+    assert d.ci95 == pytest.approx(4.302653 * 0.5 / math.sqrt(3), rel=1e-5)

@@ -228,13 +228,14 @@ def test_pdm_stops_for_a_forecast_car_and_needs_forecasts_to_see_it():
     obs = _observation([(0.0, 30.0, 0.0)])
     planner = PDMPlanner()
     plan = planner.act(obs, _cv_forecast(obs))
-    best = max(planner.last_plan, key=lambda p: (p.score, p.speed_factor))
-    assert len(planner.last_plan) == 15 and plan is best.trajectory
+    best = max(planner.proposals, key=lambda p: (p.score, p.speed_factor))
+    assert len(planner.proposals) == 15 and plan is best.trajectory
+    assert planner.last_plan.trajectory.shape == (30, 2) and planner.last_plan.action is plan
     assert best.scores["no_at_fault_collisions"] == 1.0 and best.lateral_offset == 0.0
     assert plan[-1, 3] < 5.0 and plan[-1, 1] < 30.0 - 5.0
     # The simulated proposal (tracker + bicycle, jerk-limited: it stops later than the plan)
     # still stops short of the car's rear bumper.
     assert best.simulated[-1, 3] < 5.0 and best.simulated[-1, 1] + 2.5 < 30.0 - 2.5
     blind = planner.act(obs, None)  # no forecasts: nothing to stop for, the fastest proposal wins
-    assert max(planner.last_plan, key=lambda p: p.score).speed_factor == 1.0
+    assert max(planner.proposals, key=lambda p: p.score).speed_factor == 1.0
     assert blind[-1, 3] > 10.0

@@ -54,6 +54,7 @@ from ...eval.metrics.closed_loop import (
 )
 from ...planner import Planner, register_planner
 from ...types import FUTURE_STEPS, STEP_SECONDS, Forecast
+from .forecast_planner import Plan
 from .trajectory import (
     HORIZON_STEPS,
     LANE_HALF_WIDTH,
@@ -252,10 +253,11 @@ class PDMPlanner(Planner):
 
     def __init__(self, config: PDMConfig = PDMConfig()):
         self.config = config
-        self.last_plan: list[Proposal] = []
+        self.proposals: list[Proposal] = []  # this step's, scored
+        self.last_plan: Plan | None = None  # the same for videos: simulated centres, scores, the chosen one
 
     def reset(self) -> None:
-        self.last_plan = []
+        self.proposals, self.last_plan = [], None
 
     def act(self, observation: dict, forecast: Forecast | None) -> np.ndarray:
         """The best proposal's ego-frame trajectory (40 rows of x, y, heading, speed)."""
@@ -277,7 +279,13 @@ class PDMPlanner(Planner):
         world = np.stack([trajectory_to_world(traj, pose) for _, _, traj in candidates])
         simulated = np.stack([trajectory_to_ego(w, pose) for w in tracker.simulate_batch(state, world, FUTURE_STEPS)])
         scored = score_proposals(observation, simulated, centerline, modes, weights, c)
-        self.last_plan = [Proposal(o, f, traj, sim, scores, total)
+        self.proposals = [Proposal(o, f, traj, sim, scores, total)
                           for (o, f, traj), sim, (scores, total) in zip(candidates, simulated, scored)]
-        best = max(self.last_plan, key=rank)
+        best = max(self.proposals, key=rank)
+        self.last_plan = Plan(
+            candidates=np.stack([p.simulated[1:, :2] for p in self.proposals]),
+            costs=-np.array([p.score for p in self.proposals]),
+            terms={k: np.array([p.scores[k] for p in self.proposals]) for k in best.scores},
+            labels=[f"offset {p.lateral_offset:+.0f} m, {p.speed_factor:.0%} of the limit" for p in self.proposals],
+            chosen=self.proposals.index(best), action=best.trajectory)
         return best.trajectory
