@@ -151,3 +151,12 @@ def train_loop(state: LoopState, *, steps: int, max_minutes: float | None, log_e
         bar.close()
     state.interrupted = sigterm["stop"]
     return state
+
+
+def checkpoint_fingerprint(source, ckpt: dict) -> dict:
+    """What a loaded model came from, for result fingerprints: where it was read from and
+    its content hash (``content_sha256``, the one checkpoints/README.md lists)."""
+    from .perception.checkpoint import checkpoint_hash
+
+    return {"checkpoint": str(source) if isinstance(source, (str, Path)) else "in memory",
+            "checkpoint_sha256": checkpoint_hash(ckpt)}

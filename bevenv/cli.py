@@ -6,13 +6,14 @@ import argparse
 import sys
 from pathlib import Path
 
+from .argtypes import comma_list, image_size, seed, seed_list
 from .scenarios import SCENARIOS
 
 
 def _scenario_list(text: str) -> list[str]:
     from .scenarios import get_scenario
 
-    return [get_scenario(name.strip()).name for name in text.split(",") if name.strip()]
+    return [get_scenario(name).name for name in comma_list(text)]
 
 
 def _cmd_bench(args) -> int:
@@ -32,10 +33,6 @@ def _cmd_rollout(args) -> int:
     return 0
 
 
-def _names(text: str) -> list[str]:
-    return [name.strip() for name in text.split(",") if name.strip()]
-
-
 def _cmd_eval(args) -> int:
     if args.closed_loop:
         from .eval.closed_loop import run_closed_loop_command
@@ -47,7 +44,7 @@ def _cmd_eval(args) -> int:
     result = evaluate(
         args.scenarios, args.predictors, episodes=args.episodes, seed=args.seed, steps=args.steps,
         workers=args.workers, out=args.out, progress=not args.quiet, env_kwargs={"ego": args.ego},
-        perception=args.perception, map_source=args.map_source,
+        perception=args.perception, map_source=args.map_source, overwrite=args.overwrite,
     )
     print(format_table(result.summary))
     print(f"results in {result.out_dir}/: results.jsonl, summary.json, summary.csv")
@@ -65,15 +62,14 @@ def _cmd_eval(args) -> int:
 
 
 def _cmd_bench_stack(args) -> int:
-    import json
-
+    from .atomic import check_writable, write_json_atomic
     from .eval.bench_stack import format_stack_bench, run_stack_bench, stack_figure
 
+    check_writable(args.out)
     rows = [run_stack_bench(c, args.data, scenes=args.scenes, warmup=args.warmup, threads=args.threads,
                             progress=not args.quiet) for c in args.map_checkpoints]
     print(format_stack_bench(rows))
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(rows, indent=1))
+    write_json_atomic(args.out, rows)
     print(f"rows: {args.out}; figure: {stack_figure(rows, args.figure)}")
     return 0
 
@@ -92,14 +88,6 @@ def _cmd_paper_table(args) -> int:
     return 0
 
 
-def _image_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"image size must look like 160x96 (width x height), got {text!r}") from None
-    return w, h
-
-
 def _cmd_generate(args) -> int:
     from .dataset import DatasetSpec, generate
 
@@ -111,13 +99,6 @@ def _cmd_generate(args) -> int:
     manifest = generate(args.out, spec, workers=args.workers, progress=not args.quiet)
     print(f"{len(manifest['shards'])} episodes in {args.out}/ (manifest.json lists them)")
     return 0
-
-
-def _seed_list(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seeds must be comma-separated integers, got {text!r}") from None
 
 
 def _cmd_gallery(args) -> int:
@@ -137,26 +118,27 @@ def _cmd_video(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="bevenv", description=__doc__)
+    parser = argparse.ArgumentParser(prog="bevenv", description=__doc__,
+                                     epilog="--debug anywhere on the line: tracebacks instead of one-line errors")
     sub = parser.add_subparsers(dest="command", required=True)
     all_scenarios = ",".join(SCENARIOS)
 
     bench = sub.add_parser("bench", help="ms per step: raw highway-env vs bevenv at two image sizes")
     bench.add_argument("--scenarios", type=_scenario_list, default=None, help=f"comma-separated, default all: {all_scenarios}")
     bench.add_argument("--steps", type=int, default=200)
-    bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--seed", type=seed, default=0)
     bench.set_defaults(func=_cmd_bench)
 
     rollout = sub.add_parser("rollout", help="short closed-loop rollouts: episode stats, stage timings, mosaic figures")
     rollout.add_argument("--scenarios", type=_scenario_list, default=None, help=f"comma-separated, default all: {all_scenarios}")
     rollout.add_argument("--episodes", type=int, default=1)
     rollout.add_argument("--steps", type=int, default=100, help="step limit per episode")
-    rollout.add_argument("--seed", type=int, default=0)
+    rollout.add_argument("--seed", type=seed, default=0)
     rollout.add_argument("--out", default="runs/rollout")
     rollout.set_defaults(func=_cmd_rollout)
 
     gallery = sub.add_parser("gallery", help="draw generated Town maps as one contact sheet (PNG)")
-    gallery.add_argument("--seeds", type=_seed_list, default=None, help="comma-separated map seeds (default: the first --count of --split)")
+    gallery.add_argument("--seeds", type=seed_list, default=None, help="comma-separated map seeds (default: the first --count of --split)")
     gallery.add_argument("--split", choices=["train", "val", "test"], default="train")
     gallery.add_argument("--count", type=int, default=12)
     gallery.add_argument("--tile-px", type=int, default=256)
@@ -168,10 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--scenarios", type=_scenario_list, default=list(SCENARIOS), help=f"comma-separated, default all: {all_scenarios}")
     gen.add_argument("--episodes", type=int, default=10, help="per scenario")
     gen.add_argument("--split", choices=["train", "val", "test"], default="train")
-    gen.add_argument("--seed", type=int, default=0, help="first episode seed within the split's range")
+    gen.add_argument("--seed", type=seed, default=0, help="first episode seed within the split's range")
     gen.add_argument("--steps", type=int, default=200, help="step limit per episode")
     gen.add_argument("--stride", type=int, default=1, help="keep every n-th step as a frame")
-    gen.add_argument("--image-size", type=_image_size, default=(160, 96), help="WIDTHxHEIGHT")
+    gen.add_argument("--image-size", type=image_size, default=(160, 96), help="WIDTHxHEIGHT")
     gen.add_argument("--depth", action="store_true", help="store per-pixel depth too")
     gen.add_argument("--ego", choices=["autopilot", "agent"], default="autopilot")
     gen.add_argument("--workers", type=int, default=1)
@@ -180,16 +162,18 @@ def build_parser() -> argparse.ArgumentParser:
     gen.set_defaults(func=_cmd_generate)
 
     ev = sub.add_parser("eval", help="open-loop forecasting metrics over rollouts; resumes an interrupted run")
-    ev.add_argument("--scenarios", type=_names, default=list(SCENARIOS), help=f"comma-separated, default all: {all_scenarios}")
-    ev.add_argument("--predictors", type=_names, required=True, help="comma-separated registry names")
+    ev.add_argument("--scenarios", type=comma_list, default=list(SCENARIOS), help=f"comma-separated, default all: {all_scenarios}")
+    ev.add_argument("--predictors", type=comma_list, required=True, help="comma-separated registry names")
     ev.add_argument("--episodes", type=int, default=5, help="per scenario; episode i uses seed + i")
-    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--seed", type=seed, default=0)
     ev.add_argument("--steps", type=int, default=200, help="step limit per episode")
     ev.add_argument("--workers", type=int, default=1, help="processes running whole episodes")
     ev.add_argument("--out", default="runs/eval", help="results.jsonl, summary.json, summary.csv go here")
     ev.add_argument("--ego", choices=["autopilot", "agent"], default="autopilot",
                     help="who drives the ego: highway-env's IDM/MOBIL (default) or the IDLE meta-action")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.add_argument("--overwrite", action="store_true",
+                    help="replace records in --out that another producer (code, checkpoint, options) made under the same names")
     ev.add_argument("--no-figures", dest="figures", action="store_false", help="skip the forecast figure per scenario")
     from .eval.closed_loop import add_closed_loop_arguments
 
@@ -207,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_predictor_commands(sub)  # train-predictor
 
     stack = sub.add_parser("bench-stack", help="the runtime claim: decode path vs direct (BEV) path, per stage, batch 1")
-    stack.add_argument("--map-checkpoints", type=_names, default=["checkpoints/maptr.pt"], help="comma-separated map models")
+    stack.add_argument("--map-checkpoints", type=comma_list, default=["checkpoints/maptr.pt"], help="comma-separated map models")
     stack.add_argument("--data", default="data/pred_test", help="a `bevenv generate --stride 1` dataset: the scenes")
     stack.add_argument("--scenes", type=int, default=100)
     stack.add_argument("--warmup", type=int, default=10)
@@ -220,10 +204,10 @@ def build_parser() -> argparse.ArgumentParser:
     table = sub.add_parser("paper-table", help="the paper's table: train and score every map model x map setup (resumable)")
     table.add_argument("--train", default="data/pred_train", help="prediction training split (with features/<config>/)")
     table.add_argument("--test", default="data/pred_test", help="held-out split (with features/<config>/)")
-    table.add_argument("--configs", type=_names, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"])
-    table.add_argument("--setups", type=_names, default=["gt-map", "baseline", "unc", "bev"])
+    table.add_argument("--configs", type=comma_list, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"])
+    table.add_argument("--setups", type=comma_list, default=["gt-map", "baseline", "unc", "bev"])
     table.add_argument("--seeds", type=int, default=3, help="training seeds for the --headline configs' rows")
-    table.add_argument("--headline", type=_names, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"],
+    table.add_argument("--headline", type=comma_list, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"],
                        help="configs whose rows get --seeds seeds (the others get one)")
     table.add_argument("--steps", type=int, default=1000, help="training steps (batch 16) per run: equal for every row")
     table.add_argument("--max-minutes", type=float, default=10.0, help="CPU minutes per training run at most")
@@ -240,13 +224,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def describe(err: BaseException) -> str:
+    """One line for an expected failure: the file and what is wrong with it."""
+    if isinstance(err, OSError) and err.filename is not None:
+        return f"{err.filename}: {err.strerror or err}"
+    return str(err)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    """Expected failures (bad input, unreadable or wrong files, unwritable output) end in
+    one line ``bevenv: error: ...`` and exit status 2; ``--debug`` anywhere on the command
+    line shows the traceback instead."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
+    args = build_parser().parse_args(argv)
     try:
-        args = parser.parse_args(argv)
         return args.func(args)
-    except ValueError as err:
-        print(f"bevenv: error: {err}", file=sys.stderr)
+    except (ValueError, OSError) as err:
+        if debug:
+            raise
+        print(f"bevenv: error: {describe(err)}", file=sys.stderr)
         return 2
 
 
