@@ -258,6 +258,8 @@ def closed_loop_rollout(env: BevEnv, planner: Planner, module: ForecastingModule
 def make_env(task: ClosedLoopTask, planner: Planner, render_mode: str | None = None) -> BevEnv:
     kwargs = dict(task.env_kwargs)
     kwargs["ego"] = "autopilot" if planner.autopilot else "agent"
+    if planner.action_mode is not None:
+        kwargs["action"] = planner.action_mode
     return BevEnv(task.scenario, render_mode=render_mode, **kwargs)
 
 
@@ -275,7 +277,7 @@ def run_closed_loop_episode(task: ClosedLoopTask, predictors: Mapping[str, Predi
     trace = tracer.trace()
     reference = task.reference_progress_m
     metrics = closed_loop_metrics(trace, reference)
-    if planner.autopilot and reference is None:  # the reference is its own yardstick
+    if task.planner == REFERENCE and reference is None:  # the reference is its own yardstick
         metrics = closed_loop_metrics(trace, metrics["progress_m"])
     collisions = episode_collisions(trace)
     ids = tracer.track_ids()
@@ -373,6 +375,39 @@ def summarize_closed_loop(records: list[dict]) -> list[ClosedLoopRow]:
     return rows
 
 
+@dataclass(frozen=True)
+class PairedDifference:
+    """``a - b`` of a metric over the seeds both rows ran (per-seed differences as units)."""
+
+    metric: str
+    mean: float
+    ci95: float  # half-width, Student-t over the paired differences; NaN under two pairs
+    n_pairs: int
+
+
+def paired_difference(records: list[dict], metric: str, a: Mapping[str, str], b: Mapping[str, str],
+                      scenarios: Sequence[str] | None = None) -> PairedDifference:
+    """Mean and 95% interval of ``metric(a) - metric(b)`` paired by (scenario, seed).
+
+    ``a`` and ``b`` select rows by record fields (``{"planner": "pdm", "predictor":
+    "lane_following"}``); episodes missing from either side (or with a NaN metric) are left
+    out. Pooling scenarios pairs within each scenario.
+    """
+    def side(select):
+        out = {}
+        for r in records:
+            if all(r.get(k) == v for k, v in select.items()) and (scenarios is None or r["scenario"] in scenarios):
+                value = r["metrics"].get(metric)
+                if value is not None and not (isinstance(value, float) and math.isnan(value)):
+                    out[(r["scenario"], r["seed"])] = float(value)
+        return out
+
+    left, right = side(a), side(b)
+    diffs = [left[k] - right[k] for k in sorted(set(left) & set(right))]
+    mean, ci = mean_ci95(diffs)
+    return PairedDifference(metric, mean, ci, len(diffs))
+
+
 def _cell(row: ClosedLoopRow | None, digits: int = 2) -> str:
     if row is None or row.n_episodes == 0 or math.isnan(row.mean):
         return "-"
@@ -438,8 +473,8 @@ def describe_closed_loop_episode(task: ClosedLoopTask) -> str:
 
 def _resolve_planners(planners: Sequence[str | Planner]) -> dict[str, Planner]:
     out = resolve_named(planners, make_planner, "planner")
-    if REFERENCE in out and not out[REFERENCE].autopilot:
-        raise ValueError(f"the planner name {REFERENCE!r} is kept for the privileged reference")
+    if REFERENCE in out and out[REFERENCE].uses_forecasts:
+        raise ValueError(f"the planner name {REFERENCE!r} is kept for the privileged reference (which uses no forecasts)")
     return out
 
 
@@ -511,7 +546,7 @@ def evaluate_closed_loop(
         # Phase 1: the reference rollouts, whose progress the others are normalised by.
         ref_tasks = [task(s, i, REFERENCE, REFERENCE_PREDICTOR, "none") for s in scenarios for i in range(episodes)
                      if (s, seed + i, REFERENCE, REFERENCE_PREDICTOR, "none") not in done]
-        combos = [(name, pred, mode) for name, planner in plans.items() if not planner.autopilot
+        combos = [(name, pred, mode) for name, planner in plans.items() if name != REFERENCE
                   for pred in (order if planner.uses_forecasts else [NO_PREDICTOR])
                   for mode in (modes if planner.uses_forecasts and pred != NO_PREDICTOR else ["none"])]
         key = lambda s, i, c: (s, seed + i, c[0], label(c[1]), c[2])
