@@ -7,10 +7,16 @@ import shlex
 import sys
 from pathlib import Path
 
+from ..densetnt.cli import add_train_arguments as add_densetnt_arguments
+from ..densetnt.config import SETUPS as DENSETNT_SETUPS
 from .config import SETUPS
 
 
 def _cmd_train(args) -> int:
+    if args.model == "densetnt":
+        from ..densetnt.cli import train_command
+
+        return train_command(args)
     from dataclasses import replace
 
     from .config import HivtConfig
@@ -50,8 +56,10 @@ def _paths(text: str) -> list[str]:
 
 
 def add_commands(sub) -> None:
-    tr = sub.add_parser("train-predictor", help="train the HiVT-style predictor for one map setup on a prediction dataset")
-    tr.add_argument("--setup", choices=SETUPS, required=True)
+    tr = sub.add_parser("train-predictor", help="train the HiVT- or DenseTNT-style predictor for one map setup on a prediction dataset")
+    tr.add_argument("--model", choices=("hivt", "densetnt"), default="hivt")
+    tr.add_argument("--setup", choices=sorted(set(SETUPS) | set(DENSETNT_SETUPS)), required=True,
+                    help=f"hivt: {', '.join(SETUPS)}; densetnt: {', '.join(DENSETNT_SETUPS)}")
     tr.add_argument("--data", required=True, help="a `bevenv generate --stride 1` dataset folder")
     tr.add_argument("--features", default=None, help="its `bevenv cache-features` folder (every setup but gt-map)")
     tr.add_argument("--out", required=True, help="run folder: checkpoint.pt, log.csv, summary.json")
@@ -66,6 +74,7 @@ def add_commands(sub) -> None:
     tr.add_argument("--max-minutes", type=float, default=None)
     tr.add_argument("--export", default=None, help="also write a small weights-only (fp16) checkpoint here")
     tr.add_argument("--quiet", action="store_true")
+    add_densetnt_arguments(tr)
     tr.set_defaults(func=_cmd_train)
 
     fi = sub.add_parser("prediction-figure", help="the paper's prediction picture: BEV PCA, map, history, GT future, 6 modes")

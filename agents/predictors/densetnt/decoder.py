@@ -1,0 +1,58 @@
+"""DenseTNT's heads: dense goal probability over the candidates, and goal-conditioned completion.
+
+:class:`GoalScorer`: each candidate (its position embedded, plus the target's node) attends
+to the view's global-graph nodes; its logit over all candidates of the view is the dense
+goal probability, and a small offset moves it towards the true end point (TNT's offset, so
+the candidates' spacing is not the floor of the end-point error).
+
+:class:`TrajectoryCompletion`: given the target's node and a goal, the F future positions,
+read out as offsets from the constant-speed straight line to the goal (trained with the
+true goal, teacher forcing, as DenseTNT).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from ..hivt.embedding import FeatureEmbedding, MaskedAttention
+from .config import DenseTntConfig
+
+
+def _head(dim: int, out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(dim, dim), nn.LayerNorm(dim), nn.ReLU(inplace=True), nn.Linear(dim, out))
+
+
+class GoalScorer(nn.Module):
+    def __init__(self, cfg: DenseTntConfig):
+        super().__init__()
+        d = cfg.hidden
+        self.position = FeatureEmbedding(2, d)
+        self.attn = MaskedAttention(d, cfg.heads)  # no dropout on thousands of candidates x nodes weights: costly, and the heads are small
+        self.norm = nn.LayerNorm(d)
+        self.out = _head(d, 3)  # logit, offset (2)
+
+    def forward(self, candidates: torch.Tensor, target: torch.Tensor, nodes: torch.Tensor,
+                node_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(V, C, 2), (V, D), (V, S, D), (V, S) -> logits (V, C), offsets (V, C, 2)."""
+        query = self.position(candidates) + target[:, None]
+        h = self.norm(query + self.attn(query, nodes, node_valid))
+        out = self.out(h)
+        return out[..., 0], out[..., 1:]
+
+
+class TrajectoryCompletion(nn.Module):
+    def __init__(self, cfg: DenseTntConfig, future_steps: int):
+        super().__init__()
+        d = cfg.hidden
+        self.future_steps = future_steps
+        self.goal = FeatureEmbedding(2, d)
+        self.out = _head(2 * d, 2 * future_steps)
+
+    def forward(self, target: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        """(V, D) target nodes, (V, K, 2) goals -> (V, K, F, 2) trajectories in the target's frame."""
+        v, k, _ = goals.shape
+        f = self.future_steps
+        line = goals[:, :, None] * (torch.arange(1, f + 1, dtype=goals.dtype) / f)[None, None, :, None]
+        h = torch.cat([target[:, None].expand(v, k, -1), self.goal(goals)], -1)
+        return line + self.out(h).view(v, k, f, 2)
