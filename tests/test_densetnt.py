@@ -1,7 +1,6 @@
 """The DenseTNT-style predictor: shapes, goal candidates and NMS by hand, invariance, the
 setups' inputs, training (loss goes down, resumes exactly) and the predictor contract."""
 
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,6 +17,7 @@ from bevenv.agents.predictors.hivt.scene import collate
 from bevenv.agents.predictors.hivt.train import PredictorTrainOptions
 from bevenv.predictor import make_predictor, validate_forecast
 from bevenv.types import FUTURE_STEPS, NUM_MODES
+from training_checks import assert_resumes_exactly
 from perception_tiny import one_thread  # noqa: F401  (autouse fixture)
 from test_hivt import pred_data, random_scene, transform  # noqa: F401  (pred_data: the tiny dataset fixture)
 
@@ -178,15 +178,7 @@ def test_training_resumes_to_the_same_weights_and_the_predictor_keeps_the_contra
     samples = load_setup_samples(root, features, "bev-vertices")
     cfg = small("bev-vertices", bev_channels=cfg_map.channels, bev_size=(cfg_map.bev_h, cfg_map.bev_w))
     opts = PredictorTrainOptions(steps=4, batch_size=2, warmup=1)
-    train_densetnt(cfg, samples, tmp_path / "full", opts, progress=False)
-    first = train_densetnt(cfg, samples, tmp_path / "split", replace(opts, max_minutes=1e-9), progress=False)
-    assert first["steps"] == 1 and first["stopped_for_time"]
-    assert train_densetnt(cfg, samples, tmp_path / "split", opts, progress=False)["steps"] == 4
-    full = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)["model"]
-    split = torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)["model"]
-    assert all(torch.equal(full[k], split[k]) for k in full)
-    with pytest.raises(ValueError, match="another config"):
-        train_densetnt(cfg, samples, tmp_path / "split", replace(opts, lr=opts.lr * 2), progress=False)
+    assert_resumes_exactly(train_densetnt, cfg, samples, tmp_path, opts)
 
     path = export_densetnt(tmp_path / "full", tmp_path / "densetnt.pt")
     predictor = make_predictor(f"densetnt:{path}")

@@ -3,7 +3,6 @@
 import math
 import re
 import shutil
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -25,6 +24,7 @@ from bevenv.dataset import DatasetSpec, generate
 from bevenv.integrity import BadFileError
 from bevenv.predictor import make_predictor, validate_forecast
 from bevenv.types import FUTURE_STEPS, HISTORY_STEPS, NUM_MODES
+from training_checks import assert_resumes_exactly
 from perception_tiny import one_thread, tiny  # noqa: F401  (one_thread: autouse fixture)
 
 SMALL = dict(embed_dim=16, heads=2, bev_heads=2, bev_mlp_dim=16, bev_channels=4, bev_size=(12, 6), patch=(6, 3))
@@ -228,15 +228,7 @@ def test_training_resumes_to_the_same_weights_and_the_predictor_runs(pred_data, 
     samples = load_samples(root, features, "bev")
     cfg = HivtConfig(setup="bev", **{**SMALL, "bev_channels": cfg_map.channels, "bev_size": (cfg_map.bev_h, cfg_map.bev_w)})
     opts = PredictorTrainOptions(steps=4, batch_size=2, warmup=1)
-    train_predictor(cfg, samples, tmp_path / "full", opts, progress=False)
-    first = train_predictor(cfg, samples, tmp_path / "split", replace(opts, max_minutes=1e-9), progress=False)
-    assert first["steps"] == 1 and first["stopped_for_time"]
-    assert train_predictor(cfg, samples, tmp_path / "split", opts, progress=False)["steps"] == 4
-    full = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)["model"]
-    split = torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)["model"]
-    assert all(torch.equal(full[k], split[k]) for k in full)
-    with pytest.raises(ValueError, match="another config"):
-        train_predictor(cfg, samples, tmp_path / "split", replace(opts, lr=opts.lr * 2), progress=False)
+    assert_resumes_exactly(train_predictor, cfg, samples, tmp_path, opts)
 
     path = export(tmp_path / "full", tmp_path / "hivt.pt")
     predictor = make_predictor("hivt", checkpoint=path)

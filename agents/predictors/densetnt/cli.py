@@ -2,11 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import shlex
-import sys
-from pathlib import Path
-
 
 def add_train_arguments(parser) -> None:
     parser.add_argument("--paper", action="store_true",
@@ -14,9 +9,7 @@ def add_train_arguments(parser) -> None:
 
 
 def train_command(args) -> int:
-    from dataclasses import replace
-
-    from ..hivt.train import PredictorTrainOptions
+    from ..hivt.cli import train_and_export, with_bev_grid
     from .config import DenseTntConfig
     from .data import load_setup_samples
     from .train import export_densetnt, train_densetnt
@@ -28,14 +21,5 @@ def train_command(args) -> int:
         raise ValueError(f"setup {args.setup!r} reads the map model's outputs: pass --features (a `bevenv cache-features` folder)")
     samples = load_setup_samples(args.data, features, args.setup, progress=not args.quiet)
     if cfg.uses_bev:
-        bev = samples[0].bev
-        cfg = replace(cfg, bev_channels=int(bev.shape[0]), bev_size=(int(bev.shape[1]), int(bev.shape[2])))
-    opts = PredictorTrainOptions(steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
-                                 seed=args.seed, threads=args.threads, max_minutes=args.max_minutes)
-    command = "bevenv " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    perception = None if features is None else json.loads((Path(features) / "manifest.json").read_text())["config"]
-    summary = train_densetnt(cfg, samples, args.out, opts, perception=perception, command=command, progress=not args.quiet)
-    print(json.dumps(summary))
-    if args.export and not summary["interrupted"]:
-        print(f"weights-only checkpoint: {export_densetnt(args.out, args.export)}")
-    return 0
+        cfg = with_bev_grid(cfg, samples)
+    return train_and_export(args, cfg, samples, features, train_densetnt, export_densetnt)

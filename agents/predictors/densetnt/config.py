@@ -21,9 +21,11 @@ The paper's learning rates and weight decays are :data:`PAPER_TRAINING` (train o
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass
 
-from ..hivt.config import NUM_MAP_CLASSES, PAPER_BEV_ATTENTION, HivtConfig
+from ..dict_config import DictConfig
+
+from ..hivt.config import NUM_MAP_CLASSES, PAPER_BEV_ATTENTION, BevAttentionFields, HivtConfig
 
 SETUPS = ("gt-map", "baseline", "unc", "bev-vertices", "bev-agents")
 BEV_SETUPS = ("bev-vertices", "bev-agents")  # the ones that read the map model's BEV grid
@@ -40,7 +42,9 @@ PAPER_TRAINING = {  # (setup, map model) -> lr, weight decay; strategies 2 and 3
 
 
 @dataclass(frozen=True)
-class DenseTntConfig:
+class DenseTntConfig(BevAttentionFields, DictConfig):
+    """The BEV grid (both BEV setups) and the agent-BEV attention (``bev-agents``) are HiVT's fields."""
+
     setup: str = "baseline"
     paper: bool = False  # DenseTNT's sizes and the paper's appendix; overrides the sizes below
     hidden: int = 64
@@ -58,16 +62,6 @@ class DenseTntConfig:
     nms_radius: float = 2.0  # m, DenseTNT's goal-set NMS
     # bev-vertices: BEV channels reduced per vertex by a 1x1 convolution
     bev_vertex_channels: int = 16
-    # both BEV setups: the map model's grid
-    bev_channels: int = 64
-    bev_size: tuple[int, int] = (60, 30)  # rows (y), columns (x)
-    x_range: tuple[float, float] = (-15.0, 15.0)
-    y_range: tuple[float, float] = (-30.0, 30.0)
-    # bev-agents: HiVT's agent-BEV attention (strategy 1's module)
-    patch: tuple[int, int] = (6, 3)
-    bev_depth: int = 1
-    bev_heads: int = 4
-    bev_mlp_dim: int = 128
 
     def __post_init__(self):
         if self.setup not in SETUPS:
@@ -124,17 +118,3 @@ class DenseTntConfig:
                           bev_channels=self.bev_channels, bev_size=self.bev_size, x_range=self.x_range,
                           y_range=self.y_range, patch=self.patch, bev_depth=self.bev_depth, bev_heads=self.bev_heads,
                           bev_mlp_dim=self.bev_mlp_dim)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @staticmethod
-    def from_dict(d: dict) -> "DenseTntConfig":
-        known = {f.name for f in fields(DenseTntConfig)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown DenseTntConfig fields {sorted(unknown)}; accepted: {sorted(known)}")
-        return DenseTntConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
-
-    def replace(self, **changes) -> "DenseTntConfig":
-        return replace(self, **changes)

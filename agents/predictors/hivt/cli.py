@@ -14,33 +14,45 @@ from ..densetnt.config import SETUPS as DENSETNT_SETUPS
 from .config import SETUPS
 
 
+def with_bev_grid(cfg, samples):
+    """``cfg`` sized to the samples' BEV grid (channels, rows, columns)."""
+    from dataclasses import replace
+
+    channels, rows, cols = samples[0].bev.shape
+    return replace(cfg, bev_channels=int(channels), bev_size=(int(rows), int(cols)))
+
+
+def train_and_export(args, cfg, samples, features, train, export) -> int:
+    """The rest of every ``train-predictor``: options from ``args``, ``train``, the summary, ``export``."""
+    from ...perception.features import read_feature_manifest
+    from .train import PredictorTrainOptions
+
+    opts = PredictorTrainOptions(steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
+                                 seed=args.seed, threads=args.threads, max_minutes=args.max_minutes)
+    command = "bevenv " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    perception = None if features is None else read_feature_manifest(features)["config"]
+    summary = train(cfg, samples, args.out, opts, perception=perception, command=command, progress=not args.quiet)
+    print(json.dumps(summary))
+    if args.export and not summary["interrupted"]:
+        print(f"weights-only checkpoint: {export(args.out, args.export)}")
+    return 0
+
+
 def _cmd_train(args) -> int:
     if args.model == "densetnt":
         from ..densetnt.cli import train_command
 
         return train_command(args)
-    from dataclasses import replace
-
     from .config import HivtConfig
-    from ...perception.features import read_feature_manifest
     from .data import load_samples
-    from .train import PredictorTrainOptions, export, train_predictor
+    from .train import export, train_predictor
 
     features = None if args.setup == "gt-map" else args.features
     samples = load_samples(args.data, features, args.setup, progress=not args.quiet)
     cfg = HivtConfig(setup=args.setup, embed_dim=args.embed_dim, patch=tuple(args.patch))
     if args.setup == "bev":
-        bev = samples[0].bev
-        cfg = replace(cfg, bev_channels=int(bev.shape[0]), bev_size=(int(bev.shape[1]), int(bev.shape[2])))
-    opts = PredictorTrainOptions(steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
-                                 seed=args.seed, threads=args.threads, max_minutes=args.max_minutes)
-    command = "bevenv " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    perception = None if features is None else read_feature_manifest(features)["config"]
-    summary = train_predictor(cfg, samples, args.out, opts, perception=perception, command=command, progress=not args.quiet)
-    print(json.dumps(summary))
-    if args.export and not summary["interrupted"]:
-        print(f"weights-only checkpoint: {export(args.out, args.export)}")
-    return 0
+        cfg = with_bev_grid(cfg, samples)
+    return train_and_export(args, cfg, samples, features, train_predictor, export)
 
 
 def _cmd_figure(args) -> int:

@@ -18,7 +18,9 @@ same 10 x 10 patches as the paper's (20, 10) on its 200 x 100 grid.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass
+
+from ..dict_config import DictConfig
 
 SETUPS = ("gt-map", "baseline", "unc", "bev")
 MAP_SETUPS = ("gt-map", "baseline", "unc")  # the ones that read a vector map
@@ -34,7 +36,22 @@ PAPER_BEV_ATTENTION = {
 
 
 @dataclass(frozen=True)
-class HivtConfig:
+class BevAttentionFields:
+    """The map model's BEV grid and the agent-BEV attention over it (the ``bev`` setup here,
+    DenseTNT's ``bev-agents``)."""
+
+    bev_channels: int = 64
+    bev_size: tuple[int, int] = (60, 30)  # rows (y), columns (x)
+    x_range: tuple[float, float] = (-15.0, 15.0)
+    y_range: tuple[float, float] = (-30.0, 30.0)
+    patch: tuple[int, int] = (6, 3)  # cells per patch: rows, columns
+    bev_depth: int = 1
+    bev_heads: int = 4
+    bev_mlp_dim: int = 128
+
+
+@dataclass(frozen=True)
+class HivtConfig(BevAttentionFields, DictConfig):
     setup: str = "baseline"
     embed_dim: int = 64
     heads: int = 4
@@ -44,15 +61,6 @@ class HivtConfig:
     global_layers: int = 1
     lane_points: int = 10  # each map element resampled to this many vertices (lane_points - 1 segments)
     lane_neighbors: int = 48  # the nearest lane segments (within local_radius) each agent attends to
-    # bev setup: the map model's BEV grid and the agent-BEV attention
-    bev_channels: int = 64
-    bev_size: tuple[int, int] = (60, 30)  # rows (y), columns (x)
-    x_range: tuple[float, float] = (-15.0, 15.0)
-    y_range: tuple[float, float] = (-30.0, 30.0)
-    patch: tuple[int, int] = (6, 3)  # cells per patch: rows, columns
-    bev_depth: int = 1
-    bev_heads: int = 4
-    bev_mlp_dim: int = 128
 
     def __post_init__(self):
         if self.setup not in SETUPS:
@@ -81,17 +89,3 @@ class HivtConfig:
     @property
     def num_patches(self) -> int:
         return (self.bev_size[0] // self.patch[0]) * (self.bev_size[1] // self.patch[1])
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @staticmethod
-    def from_dict(d: dict) -> "HivtConfig":
-        known = {f.name for f in fields(HivtConfig)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown HivtConfig fields {sorted(unknown)}; accepted: {sorted(known)}")
-        return HivtConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
-
-    def replace(self, **changes) -> "HivtConfig":
-        return replace(self, **changes)
