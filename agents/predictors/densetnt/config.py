@@ -58,7 +58,7 @@ class DenseTntConfig(BevAttentionFields, DictConfig):
     goal_lateral: tuple[float, ...] = (-2.0, 0.0, 2.0)  # m, "around": offsets along each element's normal (lanes are 4 m)
     goal_radius: float = 60.0  # m, candidates farther from the agent are dropped
     free_goals: bool = True  # also an agent-centric grid of candidates, for goals off the decoded map
-    free_grid: tuple[float, float, float, float, float] = (-6.0, 54.0, -12.0, 12.0, 3.0)  # x0, x1, y0, y1, step
+    free_grid: tuple[float, float, float, float, float] = (-6.0, 60.0, -24.0, 24.0, 3.0)  # x0, x1, y0, y1, step (m)
     nms_radius: float = 2.0  # m, DenseTNT's goal-set NMS
     # bev-vertices: BEV channels reduced per vertex by a 1x1 convolution
     bev_vertex_channels: int = 16

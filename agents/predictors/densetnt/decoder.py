@@ -2,7 +2,10 @@
 
 :class:`GoalScorer`: each candidate (its position embedded, plus the target's node) attends
 to the view's global-graph nodes; its logit over all candidates of the view is the dense
-goal probability, and a small offset moves it towards the true end point (TNT's offset, so
+goal probability. Each candidate's position is embedded with its offset from the target's
+kinematic goal (its last velocity held for 3 s; zero for ``bev-agents``, which sees no
+history): a prior in the spirit of HiVT's constant-velocity anchor here, so a few CPU
+minutes go into where agents turn and stop rather than into learning to extrapolate; and a small offset moves it towards the true end point (TNT's offset, so
 the candidates' spacing is not the floor of the end-point error).
 
 :class:`TrajectoryCompletion`: given the target's node and a goal, the F future positions,
@@ -27,15 +30,15 @@ class GoalScorer(nn.Module):
     def __init__(self, cfg: DenseTntConfig):
         super().__init__()
         d = cfg.hidden
-        self.position = FeatureEmbedding(2, d)
+        self.position = FeatureEmbedding(4, d)  # candidate, candidate - kinematic goal
         self.attn = MaskedAttention(d, cfg.heads)  # no dropout on thousands of candidates x nodes weights: costly, and the heads are small
         self.norm = nn.LayerNorm(d)
         self.out = _head(d, 3)  # logit, offset (2)
 
-    def forward(self, candidates: torch.Tensor, target: torch.Tensor, nodes: torch.Tensor,
+    def forward(self, candidates: torch.Tensor, kinematic: torch.Tensor, target: torch.Tensor, nodes: torch.Tensor,
                 node_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(V, C, 2), (V, D), (V, S, D), (V, S) -> logits (V, C), offsets (V, C, 2)."""
-        query = self.position(candidates) + target[:, None]
+        """(V, C, 2), (V, 2), (V, D), (V, S, D), (V, S) -> logits (V, C), offsets (V, C, 2)."""
+        query = self.position(torch.cat([candidates, candidates - kinematic[:, None]], -1)) + target[:, None]
         h = self.norm(query + self.attn(query, nodes, node_valid))
         out = self.out(h)
         return out[..., 0], out[..., 1:]

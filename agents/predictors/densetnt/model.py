@@ -23,7 +23,7 @@ from .config import DenseTntConfig
 from .decoder import GoalScorer, TrajectoryCompletion
 from .goals import goal_candidates, select_goals
 from .vectornet import GlobalGraph, PolylineSubgraph
-from .views import Views, agent_vectors, map_vectors
+from .views import Views, agent_vectors, kinematic_goal, map_vectors
 
 AGENT_FEATURES = 6  # start, end, is-target, time (views.agent_vectors)
 
@@ -85,7 +85,9 @@ class DenseTntModel(nn.Module):
         nodes = self.global_graph(torch.cat([agents, lanes], 1), valid)
         target = nodes[torch.arange(len(views.agent)), views.agent]
         candidates, candidate_valid = goal_candidates(views.local(scene.lanes[views.scene]), scene.lane_valid[views.scene], self.cfg)
-        logits, offsets = self.goal_scorer(candidates, target, nodes, valid)
+        kinematic = (kinematic_goal(scene, views, FUTURE_STEPS) if self.cfg.uses_history
+                     else torch.zeros_like(views.origin))  # bev-agents: no history, no velocity
+        logits, offsets = self.goal_scorer(candidates, kinematic, target, nodes, valid)
         return {"target": target, "candidates": candidates, "candidate_valid": candidate_valid,
                 "logits": logits.masked_fill(~candidate_valid, float("-inf")), "offsets": offsets}
 

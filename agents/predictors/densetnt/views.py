@@ -33,6 +33,11 @@ class Views:
         shape = lambda t: t.view(-1, *extra)
         return to_local(xy - self.origin.view(-1, *extra, 2), shape(self.cos), shape(self.sin))
 
+    def rotate(self, v: torch.Tensor) -> torch.Tensor:
+        """(V, ..., 2) ego-frame vectors (displacements) -> each view's target frame."""
+        extra = (1,) * (v.dim() - 2)
+        return to_local(v, self.cos.view(-1, *extra), self.sin.view(-1, *extra))
+
     def ego(self, xy: torch.Tensor) -> torch.Tensor:
         """The inverse of :meth:`local`."""
         extra = (1,) * (xy.dim() - 2)
@@ -45,6 +50,13 @@ def target_views(scene: Scene) -> Views:
     b, n = torch.nonzero(scene.target, as_tuple=True)
     heading = scene.heading[b, n]
     return Views(scene=b, agent=n, origin=scene.xy[b, n, -1], cos=torch.cos(heading), sin=torch.sin(heading))
+
+
+def kinematic_goal(scene: Scene, views: Views, future_steps: int) -> torch.Tensor:
+    """(V, 2) where each target ends at its last step's velocity, in its frame (zero without two observed steps)."""
+    xy, valid = scene.xy[views.scene, views.agent], scene.valid[views.scene, views.agent]
+    step = (xy[:, -1] - xy[:, -2]) * (valid[:, -1] & valid[:, -2])[:, None]
+    return views.rotate(step) * future_steps
 
 
 def agent_vectors(scene: Scene, views: Views) -> tuple[torch.Tensor, torch.Tensor]:
