@@ -1,6 +1,7 @@
 """The DenseTNT-style predictor: shapes, goal candidates and NMS by hand, invariance, the
 setups' inputs, training (loss goes down, resumes exactly) and the predictor contract."""
 
+import math
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from bevenv.agents.predictors.densetnt.data import load_setup_samples, training_
 from bevenv.agents.predictors.densetnt.goals import free_grid, goal_candidates, select_goals
 from bevenv.agents.predictors.densetnt.model import DenseTntModel, sample_bev
 from bevenv.agents.predictors.densetnt.train import batch_loss, export_densetnt, train_densetnt
-from bevenv.agents.predictors.densetnt.views import target_views
+from bevenv.agents.predictors.densetnt.views import kinematic_goal, target_views
 from bevenv.agents.predictors.hivt.scene import collate
 from bevenv.agents.predictors.hivt.train import PredictorTrainOptions
 from bevenv.predictor import make_predictor, validate_forecast
@@ -92,6 +93,20 @@ def test_nms_goal_selection_by_hand():
     assert select_goals(points, scores, few, 4, 2.0).tolist() == [[2, 4, 2, 2]]
     with pytest.raises(ValueError, match="at least one valid"):
         select_goals(points, scores, torch.zeros(1, 6, dtype=torch.bool), 2, 2.0)
+
+
+def test_kinematic_goal_holds_the_last_velocity_in_the_target_frame_by_hand():
+    rng = np.random.default_rng(4)
+    scene = random_scene(rng, n=2, lanes=1)
+    scene["heading"][:] = math.pi / 2  # both face +y
+    scene["xy"][0, -2:] = [[5.0, 1.0], [5.0, 2.0]]  # 1 m per step along +y: straight ahead, 30 m in 3 s
+    scene["xy"][1, -2:] = [[0.0, 0.0], [0.5, 0.0]]  # 0.5 m per step along +x: to the target's right (-y)
+    scene["valid"][1, -2] = True
+    batch = batch_of(scene)
+    goal = kinematic_goal(batch, target_views(batch), FUTURE_STEPS)
+    assert torch.allclose(goal, torch.tensor([[30.0, 0.0], [0.0, -15.0]]), atol=1e-4)
+    batch.valid[0, 1, -2] = False  # no second observed step: no velocity
+    assert torch.allclose(kinematic_goal(batch, target_views(batch), FUTURE_STEPS)[1], torch.zeros(2))
 
 
 def test_sample_bev_reads_cell_centres_and_interpolates_between_them():

@@ -60,6 +60,7 @@ class DenseTntConfig(BevAttentionFields, DictConfig):
     free_goals: bool = True  # also an agent-centric grid of candidates, for goals off the decoded map
     free_grid: tuple[float, float, float, float, float] = (-6.0, 60.0, -24.0, 24.0, 3.0)  # x0, x1, y0, y1, step (m)
     nms_radius: float = 2.0  # m, DenseTNT's goal-set NMS
+    kinematic_prior: bool = True  # candidates also see their offset from the last velocity held 3 s (see .decoder)
     # bev-vertices: BEV channels reduced per vertex by a 1x1 convolution
     bev_vertex_channels: int = 16
 

@@ -5,7 +5,8 @@ to the view's global-graph nodes; its logit over all candidates of the view is t
 goal probability. Each candidate's position is embedded with its offset from the target's
 kinematic goal (its last velocity held for 3 s; zero for ``bev-agents``, which sees no
 history): a prior in the spirit of HiVT's constant-velocity anchor here, so a few CPU
-minutes go into where agents turn and stop rather than into learning to extrapolate; and a small offset moves it towards the true end point (TNT's offset, so
+minutes go into where agents turn and stop rather than into learning to extrapolate
+(``kinematic_prior=False`` leaves it out); and a small offset moves it towards the true end point (TNT's offset, so
 the candidates' spacing is not the floor of the end-point error).
 
 :class:`TrajectoryCompletion`: given the target's node and a goal, the F future positions,
@@ -30,7 +31,8 @@ class GoalScorer(nn.Module):
     def __init__(self, cfg: DenseTntConfig):
         super().__init__()
         d = cfg.hidden
-        self.position = FeatureEmbedding(4, d)  # candidate, candidate - kinematic goal
+        self.kinematic = cfg.kinematic_prior
+        self.position = FeatureEmbedding(4 if self.kinematic else 2, d)  # candidate (, candidate - kinematic goal)
         self.attn = MaskedAttention(d, cfg.heads)  # no dropout on thousands of candidates x nodes weights: costly, and the heads are small
         self.norm = nn.LayerNorm(d)
         self.out = _head(d, 3)  # logit, offset (2)
@@ -38,7 +40,8 @@ class GoalScorer(nn.Module):
     def forward(self, candidates: torch.Tensor, kinematic: torch.Tensor, target: torch.Tensor, nodes: torch.Tensor,
                 node_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(V, C, 2), (V, 2), (V, D), (V, S, D), (V, S) -> logits (V, C), offsets (V, C, 2)."""
-        query = self.position(torch.cat([candidates, candidates - kinematic[:, None]], -1)) + target[:, None]
+        where = torch.cat([candidates, candidates - kinematic[:, None]], -1) if self.kinematic else candidates
+        query = self.position(where) + target[:, None]
         h = self.norm(query + self.attn(query, nodes, node_valid))
         out = self.out(h)
         return out[..., 0], out[..., 1:]
