@@ -206,6 +206,12 @@ def test_training_resumes_to_the_same_weights_and_the_predictor_keeps_the_contra
         predictor.predict(smp.inputs(frozenset({"history", "vector_map"})))
     with pytest.raises(ValueError, match="not a bevenv"):
         make_predictor(f"hivt:{path}")
+    from bevenv.eval.runner import evaluate  # in the loop, behind a map model: its decoded map and its BEV
+
+    result = evaluate(["Intersection"], [f"densetnt:{path}"], episodes=1, steps=25, out=tmp_path / "eval", progress=False,
+                      env_kwargs={"image_size": [64, 32]}, perception=str(root / "maptr-tiny.pt"))
+    assert {r["predictor"] for r in result.records} == {f"densetnt:{path}@maptr-tiny"}
+    assert all(r["timings_ms"]["predict"] > 0 and r["timings_ms"]["decode"] > 0 for r in result.records)  # it ran on the decoded map
     with pytest.raises(ValueError, match="train one"):
         make_predictor("densetnt")
 
