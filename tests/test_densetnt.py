@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from bevenv import cli
-from bevenv.agents.predictors.densetnt.config import SETUPS, DenseTntConfig
+from bevenv.agents.predictors.densetnt.config import SETUPS, DenseTntConfig, paper_training
 from bevenv.agents.predictors.densetnt.data import load_setup_samples, training_scene
 from bevenv.agents.predictors.densetnt.goals import free_grid, goal_candidates, select_goals
 from bevenv.agents.predictors.densetnt.model import DenseTntModel, sample_bev
@@ -168,6 +168,7 @@ def test_config_names_what_is_accepted():
     paper = DenseTntConfig(setup="bev-vertices", paper=True)
     assert (paper.hidden, paper.map_hidden, paper.dropout) == (128, 256, 0.2)  # the appendix: a 2x wider lane subgraph
     assert DenseTntConfig.from_dict(paper.to_dict()) == paper
+    assert paper_training("bev-vertices", "maptrv2-cl") == (2e-4, 0.05) and paper_training("gt-map", None) == (1e-3, 1e-2)
     s3 = DenseTntConfig(setup="bev-agents", paper=True)
     assert (s3.bev_depth, s3.bev_heads, s3.bev_mlp_dim, s3.patch) == (6, 16, 128, (6, 3))  # Table 6's StreamMapNet row
 
@@ -225,3 +226,6 @@ def test_train_predictor_cli_trains_densetnt_and_keeps_hivt_the_default(pred_dat
     assert cli.main([*args, "--embed-dim", "16", "--out", str(tmp_path / "h"), "--export", str(tmp_path / "h.pt")]) == 0
     assert make_predictor("hivt", checkpoint=tmp_path / "h.pt").cfg.setup == "gt-map"
     assert cli.main([*args, "--model", "densetnt", "--setup", "bev", "--out", str(tmp_path / "x")]) == 2
+    assert cli.main([*args, "--model", "densetnt", "--paper", "--lr", "0.5", "--out", str(tmp_path / "p")]) == 0
+    paper = torch.load(tmp_path / "p" / "checkpoint.pt", weights_only=True)
+    assert paper["config"]["hidden"] == 128 and (paper["train"]["lr"], paper["train"]["weight_decay"]) == (1e-3, 1e-2)

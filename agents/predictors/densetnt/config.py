@@ -16,7 +16,7 @@ bev-agents    strategy 3: no agent history at all; each agent node is HiVT's
 The default (hidden 64, 3 subgraph layers, 1 global layer) trains on a 2-core CPU;
 ``paper=True`` sets DenseTNT's / VectorNet's sizes (hidden 128) and, for the two BEV
 strategies, the paper's appendix (dropout 0.2; Table 6's BEV attention for ``bev-agents``).
-The paper's learning rates and weight decays are :data:`PAPER_TRAINING` (train options).
+The paper's learning rates and weight decays are :func:`paper_training` (train options).
 """
 
 from __future__ import annotations
@@ -32,13 +32,19 @@ BEV_SETUPS = ("bev-vertices", "bev-agents")  # the ones that read the map model'
 
 # DenseTNT (Gu et al. 2021) / VectorNet sizes, and the paper's appendix (its Tables 7 and 8).
 PAPER_SIZES = dict(hidden=128, subgraph_layers=3, global_layers=1, heads=2, goal_points=20)
-PAPER_TRAINING = {  # (setup, map model) -> lr, weight decay; strategies 2 and 3 also dropout 0.2
-    ("baseline", None): dict(lr=1e-3, weight_decay=1e-2),
-    ("bev-vertices", "maptr"): dict(lr=1.5e-4, weight_decay=0.05),
-    ("bev-vertices", "maptrv2"): dict(lr=1.5e-4, weight_decay=0.05),
-    ("bev-vertices", "maptrv2-cl"): dict(lr=2e-4, weight_decay=0.05),
-    ("bev-agents", "streammapnet"): dict(lr=5e-4, weight_decay=1e-2),
+PAPER_TRAINING = {  # (setup, map model) -> (lr, weight decay); strategies 2 and 3 also dropout 0.2
+    ("bev-vertices", "maptr"): (1.5e-4, 0.05),
+    ("bev-vertices", "maptrv2"): (1.5e-4, 0.05),
+    ("bev-vertices", "maptrv2-cl"): (2e-4, 0.05),
+    ("bev-agents", "streammapnet"): (5e-4, 1e-2),
 }
+DENSETNT_TRAINING = (1e-3, 1e-2)  # DenseTNT's own (the appendix: weight decay "increased to 0.05 from 0.01")
+
+
+def paper_training(setup: str, map_model: str | None) -> tuple[float, float]:
+    """(lr, weight decay) the paper trained ``setup`` with on ``map_model``'s outputs; DenseTNT's
+    own for the vector setups and for pairs the paper did not train (e.g. strategy 2 on StreamMapNet)."""
+    return PAPER_TRAINING.get((setup, map_model), DENSETNT_TRAINING)
 
 
 @dataclass(frozen=True)
