@@ -65,7 +65,7 @@ class DenseTntConfig(BevAttentionFields, DictConfig):
     goal_radius: float = 60.0  # m, candidates farther from the agent are dropped
     free_goals: bool = True  # also an agent-centric grid of candidates, for goals off the decoded map
     free_grid: tuple[float, float, float, float, float] = (-6.0, 60.0, -24.0, 24.0, 3.0)  # x0, x1, y0, y1, step (m)
-    nms_radius: float = 2.0  # m, DenseTNT's goal-set NMS
+    nms_radius: float = 8.0  # m, the goal-set NMS (decode only): lowest minFDE_6 on the training split (2 m: +26 %)
     kinematic_prior: bool = True  # candidates also see their offset from the last velocity held 3 s (see .decoder)
     # bev-vertices: BEV channels reduced per vertex by a 1x1 convolution
     bev_vertex_channels: int = 16
