@@ -20,20 +20,20 @@ Splits are disjoint by construction: each split draws its episode seeds from its
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import warnings
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from importlib.metadata import version
 from pathlib import Path
+from typing import Sequence
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from . import frames
-from .env import BevEnv, idle_action
 from .atomic import write_bytes_atomic, write_json_atomic
+from .env import BevEnv, idle_action
+from .eval.backend import Backend, Job, Progress, Resources, as_backend
 from .integrity import BadFileError, Shard, file_record, npz_bytes, read_json
 from .scenarios import get_scenario
 from .types import FUTURE_STEPS, HISTORY_STEPS
@@ -135,9 +135,9 @@ def rollout_shard(spec: DatasetSpec, scenario: str, seed: int) -> dict[str, np.n
     return out
 
 
-def write_atomic(path: Path, arrays: dict[str, np.ndarray]) -> dict:
-    """Write a shard atomically; returns its record (sha256 and size) for the manifest."""
-    blob = npz_bytes(arrays)
+def write_shard(path: Path, blob: bytes) -> dict:
+    """Write a shard (``npz_bytes``, made by a worker) atomically; returns its record
+    (sha256 and size) for the manifest."""
     write_bytes_atomic(path, blob)
     return file_record(blob)
 
@@ -166,9 +166,15 @@ def _check_or_write_manifest(out_dir: Path, spec: DatasetSpec) -> dict:
     return manifest
 
 
-def _generate_one(job: tuple[DatasetSpec, str, int, str]) -> tuple[str, dict]:
-    spec, scenario, seed, path = job
-    return Path(path).name, write_atomic(Path(path), rollout_shard(spec, scenario, seed))
+SHARD_RESOURCES = Resources(cpus=1, memory_mb=1024)
+
+
+def _shard_in_worker(shard: tuple[str, int], shared) -> bytes:
+    return npz_bytes(rollout_shard(shared["spec"], *shard))
+
+
+def describe_shard(shard: tuple[str, int]) -> str:
+    return f"{shard[0]} episode seed {shard[1]}"
 
 
 def _record(entry: dict) -> dict | None:
@@ -190,8 +196,11 @@ def _keep_whole_shards(out_dir: Path, manifest: dict) -> list[dict]:
     return todo
 
 
-def generate(out_dir: str | Path, spec: DatasetSpec, workers: int = 1, progress: bool = True) -> dict:
-    """Write the dataset (or its missing shards) to ``out_dir``; returns the manifest."""
+def generate(out_dir: str | Path, spec: DatasetSpec, workers: int = 1, progress: bool = True,
+             backend: str | Backend = "local", ray_address: str | None = None) -> dict:
+    """Write the dataset (or its missing shards) to ``out_dir``; returns the manifest.
+    ``backend`` ("local" or "ray") rolls the episodes out; shards are written here only."""
+    executor = as_backend(backend, workers, ray_address)  # a bad choice is refused before any work
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest = _check_or_write_manifest(out_dir, spec)
@@ -199,24 +208,15 @@ def generate(out_dir: str | Path, spec: DatasetSpec, workers: int = 1, progress:
         stale.unlink()
     todo = _keep_whole_shards(out_dir, manifest)
     write_json_atomic(out_dir / MANIFEST, manifest)
-    entries = {entry["file"]: entry for entry in todo}
-    jobs = [(spec, e["scenario"], e["seed"], str(out_dir / e["file"])) for e in todo]
-    bar = tqdm(total=len(manifest["shards"]), initial=len(manifest["shards"]) - len(jobs), desc="generate", unit="episode", disable=not progress)
-
-    def landed(result: tuple[str, dict]) -> None:
-        name, record = result
-        entries[name].update(record)
-        write_json_atomic(out_dir / MANIFEST, manifest)
-        bar.update()
-
-    if workers <= 1:
-        for job in jobs:
-            landed(_generate_one(job))
-    else:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for result in pool.imap_unordered(_generate_one, jobs):
-                landed(result)
+    entries = {(e["scenario"], e["seed"]): e for e in todo}
+    job = Job(_shard_in_worker, {"spec": spec}, resources=SHARD_RESOURCES, describe=describe_shard)
+    bar = Progress(len(manifest["shards"]), "generate", enabled=progress, initial=len(manifest["shards"]) - len(todo))
+    with executor:
+        for shard, blob in bar.results(executor.run(job, list(entries))):
+            entries[shard].update(write_shard(out_dir / entries[shard]["file"], blob))
+            write_json_atomic(out_dir / MANIFEST, manifest)
     bar.close()
+    bar.raise_failures()
     return manifest
 
 
@@ -253,10 +253,11 @@ class FrameDataset:
     shuffled pass over 10,000 frames never holds more than a few episodes in memory.
     """
 
-    def __init__(self, root: str | Path, cache_shards: int = 4):
+    def __init__(self, root: str | Path, cache_shards: int = 4, files: Sequence[str] | None = None):
         self.root = Path(root)
         self.manifest = read_manifest(self.root)
-        self._shards = dataset_shards(self.root, self.manifest)
+        self._shards = [s for s in dataset_shards(self.root, self.manifest)
+                        if files is None or s.path.name in files]  # ``files``: only these shards
         self.files = [s.path.name for s in self._shards]
         if not self.files:
             raise ValueError(f"{self.root} has no shards yet; run `bevenv generate` first")

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, fields
@@ -31,7 +30,6 @@ from typing import Mapping, Sequence
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from ..agents.planners import ActionSpec, LatencyBuffer, Planner, RouteProvider, make_planner, parse_latency
 from ..argtypes import comma_list
@@ -42,10 +40,12 @@ from ..world import WorldState
 from ..wrappers import ForecastingModule
 from .metrics.closed_loop import METRICS, STATISTICS, EpisodeTrace, box_corners, closed_loop_metrics, episode_collisions
 from ..atomic import write_json_atomic
+from .backend import Backend, Job, Progress, as_backend
 from .output import OutputLock
 from .provenance import component_fingerprint, producer, refuse_or_drop_stale
-from .runner import (RESULTS_FILE, _rewrite, append_records, check_run, check_stack, load_perception, read_records,
-                     resolve_named, resolve_map_source, resolve_predictors, stack_label)
+from .runner import (EPISODE_RESOURCES, RESULTS_FILE, _rewrite, append_records, check_run, check_stack, checkpoint_files,
+                     describe_episode, load_perception, read_records, resolve_named, resolve_map_source, resolve_predictors,
+                     stack_label)
 from .summary import CI_METHOD, _json_value, mean_ci95, write_rows_csv
 
 NO_PREDICTOR = "none"  # the planner drives without forecasts (a control: what forecasts buy)
@@ -425,27 +425,15 @@ class ClosedLoopResult:
     out_dir: Path
 
 
-_WORKER: dict[str, dict] = {"predictors": {}, "planners": {}}
+def _episode_in_worker(task: ClosedLoopTask, shared: Mapping) -> dict:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return run_closed_loop_episode(task, shared["predictors"], shared["planners"])
 
 
-def _init_worker(predictors: dict, planners: dict) -> None:
-    warnings.simplefilter("ignore")
-    _WORKER["predictors"].update(predictors)
-    _WORKER["planners"].update(planners)
-
-
-def _run_in_worker(task: ClosedLoopTask) -> dict:
-    return run_closed_loop_episode(task, _WORKER["predictors"], _WORKER["planners"])
-
-
-def _run_tasks(tasks: list[ClosedLoopTask], predictors: dict, planners: dict, workers: int):
-    if workers == 1 or len(tasks) <= 1:
-        for task in tasks:
-            yield run_closed_loop_episode(task, predictors, planners)
-        return
-    context = multiprocessing.get_context("spawn")
-    with context.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(predictors, planners)) as pool:
-        yield from pool.imap_unordered(_run_in_worker, tasks)
+def describe_closed_loop_episode(task: ClosedLoopTask) -> str:
+    """How a failed episode is reported: the episode and seed, and which stack drove it."""
+    return f"{describe_episode(task)} {task.planner}/{task.label}/{task.latency}"
 
 
 def _resolve_planners(planners: Sequence[str | Planner]) -> dict[str, Planner]:
@@ -473,6 +461,8 @@ def evaluate_closed_loop(
     map_source: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    backend: str | Backend = "local",
+    ray_address: str | None = None,
 ) -> ClosedLoopResult:
     """Run (or resume) a closed-loop evaluation; write results.jsonl, summary.json, summary.csv.
 
@@ -483,9 +473,12 @@ def evaluate_closed_loop(
     default with one, or "gt") says which map they see. Records then name the predictor
     ``<name>@<perception>``; each carries the fingerprint of what produced it, and a resume
     refuses another producer's records under the same names (``overwrite`` replaces them).
+    ``backend`` ("local" or "ray", :mod:`bevenv.eval.backend`) runs the episodes; records
+    are written here only.
     """
     map_source = resolve_map_source(perception, map_source)
     scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers, seed=seed)
+    executor = as_backend(backend, workers, ray_address)  # a bad choice is refused before any work
     is_none = lambda p: isinstance(p, str) and p == NO_PREDICTOR
     named = [p for p in predictors if not is_none(p)]
     resolved = resolve_predictors(named) if named else {}
@@ -523,32 +516,39 @@ def evaluate_closed_loop(
                   for mode in (modes if planner.uses_forecasts and pred != NO_PREDICTOR else ["none"])]
         key = lambda s, i, c: (s, seed + i, c[0], label(c[1]), c[2])
         total = len(ref_tasks) + sum(1 for s in scenarios for i in range(episodes) for c in combos if key(s, i, c) not in done)
-        with tqdm(total=total, desc="closed-loop", unit="episode", disable=not progress) as bar:
-            for new in _run_tasks(ref_tasks, resolved, plans, workers):
+        job = Job(_episode_in_worker, {"predictors": resolved, "planners": plans}, checkpoint_files(perception),
+                  EPISODE_RESOURCES, describe_closed_loop_episode)
+        bar = Progress(total, "closed-loop", enabled=progress)
+        with executor:
+            for _, new in bar.results(executor.run(job, ref_tasks)):
                 new = {**new, "producer": producers[producer_label(new)]}
                 append_records(path, [new])
                 records.append(new)
                 done[episode_key(new)] = new
-                bar.update()
-            # Phase 2: every planner x predictor x latency, paired by seed.
+            # Phase 2: every planner x predictor x latency, paired by seed (where the reference ran).
             tasks = []
             for s in scenarios:
                 for i in range(episodes):
-                    ref = done[(s, seed + i, REFERENCE, REFERENCE_PREDICTOR, "none")]["metrics"]["progress_m"]
+                    ref = done.get((s, seed + i, REFERENCE, REFERENCE_PREDICTOR, "none"))
                     for c in combos:
-                        if key(s, i, c) not in done:
-                            tasks.append(task(s, i, *c, ref=ref))
-            for new in _run_tasks(tasks, resolved, plans, workers):
+                        if key(s, i, c) in done:
+                            continue
+                        if ref is None:
+                            bar.skip(describe_closed_loop_episode(task(s, i, *c)), "not run: this seed's reference episode failed")
+                        else:
+                            tasks.append(task(s, i, *c, ref=ref["metrics"]["progress_m"]))
+            for _, new in bar.results(executor.run(job, tasks)):
                 new = {**new, "producer": producers[producer_label(new)]}
                 append_records(path, [new])
                 records.append(new)
-                bar.update()
+        bar.close()
         seeds = range(seed, seed + episodes)
         wanted = {(REFERENCE, REFERENCE_PREDICTOR, "none"), *((c[0], label(c[1]), c[2]) for c in combos)}
         ours = [r for r in records if r["scenario"] in scenarios and r["seed"] in seeds
                 and (r["planner"], r["predictor"], r["latency"]) in wanted]
         summary = summarize_closed_loop(ours)
         write_closed_loop_summary(summary, out_dir)
+    bar.raise_failures()
     return ClosedLoopResult(ours, summary, out_dir)
 
 
@@ -593,6 +593,7 @@ def run_closed_loop_command(args) -> int:
         args.scenarios, args.predictors, planners=args.planners, latencies=closed_loop_latencies(args),
         episodes=args.episodes, seed=args.seed, steps=args.steps, workers=args.workers, out=out,
         sequential=args.sequential, traces=args.traces, progress=not args.quiet, overwrite=getattr(args, "overwrite", False),
+        backend=getattr(args, "backend", "local"), ray_address=getattr(args, "ray_address", None),
         perception=getattr(args, "perception", None), map_source=getattr(args, "map_source", None),
     )
     print(format_closed_loop_table(result.summary))
