@@ -9,32 +9,50 @@ import sys
 from bevenv.argtypes import comma_list
 from bevenv.argtypes import seed as seed_arg
 
+from ..densetnt.cli import add_train_arguments as add_densetnt_arguments
+from ..densetnt.config import SETUPS as DENSETNT_SETUPS
 from .config import SETUPS
 
 
-def _cmd_train(args) -> int:
+def with_bev_grid(cfg, samples):
+    """``cfg`` sized to the samples' BEV grid (channels, rows, columns)."""
     from dataclasses import replace
 
-    from .config import HivtConfig
+    channels, rows, cols = samples[0].bev.shape
+    return replace(cfg, bev_channels=int(channels), bev_size=(int(rows), int(cols)))
+
+
+def train_and_export(args, cfg, samples, features, train, export) -> int:
+    """The rest of every ``train-predictor``: options from ``args``, ``train``, the summary, ``export``."""
     from ...perception.features import read_feature_manifest
+    from .train import PredictorTrainOptions
+
+    opts = PredictorTrainOptions(steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
+                                 seed=args.seed, threads=args.threads, max_minutes=args.max_minutes)
+    command = "bevenv " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    perception = None if features is None else read_feature_manifest(features)["config"]
+    summary = train(cfg, samples, args.out, opts, perception=perception, command=command, progress=not args.quiet)
+    print(json.dumps(summary))
+    if args.export and not summary["interrupted"]:
+        print(f"weights-only checkpoint: {export(args.out, args.export)}")
+    return 0
+
+
+def _cmd_train(args) -> int:
+    if args.model == "densetnt":
+        from ..densetnt.cli import train_command
+
+        return train_command(args)
+    from .config import HivtConfig
     from .data import load_samples
-    from .train import PredictorTrainOptions, export, train_predictor
+    from .train import export, train_predictor
 
     features = None if args.setup == "gt-map" else args.features
     samples = load_samples(args.data, features, args.setup, progress=not args.quiet)
     cfg = HivtConfig(setup=args.setup, embed_dim=args.embed_dim, patch=tuple(args.patch))
     if args.setup == "bev":
-        bev = samples[0].bev
-        cfg = replace(cfg, bev_channels=int(bev.shape[0]), bev_size=(int(bev.shape[1]), int(bev.shape[2])))
-    opts = PredictorTrainOptions(steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
-                                 seed=args.seed, threads=args.threads, max_minutes=args.max_minutes)
-    command = "bevenv " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    perception = None if features is None else read_feature_manifest(features)["config"]
-    summary = train_predictor(cfg, samples, args.out, opts, perception=perception, command=command, progress=not args.quiet)
-    print(json.dumps(summary))
-    if args.export and not summary["interrupted"]:
-        print(f"weights-only checkpoint: {export(args.out, args.export)}")
-    return 0
+        cfg = with_bev_grid(cfg, samples)
+    return train_and_export(args, cfg, samples, features, train_predictor, export)
 
 
 def _cmd_figure(args) -> int:
@@ -49,8 +67,10 @@ def _ints(text: str) -> list[int]:
 
 
 def add_commands(sub) -> None:
-    tr = sub.add_parser("train-predictor", help="train the HiVT-style predictor for one map setup on a prediction dataset")
-    tr.add_argument("--setup", choices=SETUPS, required=True)
+    tr = sub.add_parser("train-predictor", help="train the HiVT- or DenseTNT-style predictor for one map setup on a prediction dataset")
+    tr.add_argument("--model", choices=("hivt", "densetnt"), default="hivt")
+    tr.add_argument("--setup", choices=sorted(set(SETUPS) | set(DENSETNT_SETUPS)), required=True,
+                    help=f"hivt: {', '.join(SETUPS)}; densetnt: {', '.join(DENSETNT_SETUPS)}")
     tr.add_argument("--data", required=True, help="a `bevenv generate --stride 1` dataset folder")
     tr.add_argument("--features", default=None, help="its `bevenv cache-features` folder (every setup but gt-map)")
     tr.add_argument("--out", required=True, help="run folder: checkpoint.pt, log.csv, summary.json")
@@ -65,6 +85,7 @@ def add_commands(sub) -> None:
     tr.add_argument("--max-minutes", type=float, default=None)
     tr.add_argument("--export", default=None, help="also write a small weights-only (fp16) checkpoint here")
     tr.add_argument("--quiet", action="store_true")
+    add_densetnt_arguments(tr)
     tr.set_defaults(func=_cmd_train)
 
     fi = sub.add_parser("prediction-figure", help="the paper's prediction picture: BEV PCA, map, history, GT future, 6 modes")
