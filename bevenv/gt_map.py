@@ -104,6 +104,7 @@ class _Raster:
         return np.rint(self.to_pixel(xy) * (1 << shift)).astype(np.int32)
 
 
+
 class RoadGeometry:
     """World-frame geometry of one road network, built once per episode."""
 
@@ -152,23 +153,11 @@ class RoadGeometry:
         all_sides = np.concatenate([s for lane in lanes for s in lane.sides])
         raster = _Raster(all_sides.min(0) - 10.0, all_sides.max(0) + 10.0, resolution)
 
-        polygons = [
-            np.concatenate([lane.sides[0][a : b + 1], lane.sides[1][a : b + 1][::-1]])
-            for lane in lanes
-            for a, b in _chunk_bounds(len(lane.center))
-        ]
-        drivable = np.zeros(raster.shape, np.uint8)
-        for polygon in polygons:  # one call per polygon: a single call fills by parity, so overlaps would be holes
-            cv2.fillPoly(drivable, [raster.fixed_point(polygon)], 1, cv2.LINE_8, shift=2)
-        # Close cracks (up to ~1 m) where two lanes meet at slightly different widths or
-        # headings; real gaps between roads are wider.
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
-        drivable = cv2.morphologyEx(drivable, cv2.MORPH_CLOSE, kernel)
-        # Pave the slivers that lanes crossing a junction leave between them (a few m^2);
-        # real islands (a roundabout's centre, the racetrack's infield) are far larger.
-        fill_small_holes(drivable, raster)
-
-        markings = _deduplicated_markings(lanes, raster)
+        lane_surface = _fill(_lane_polygons(lanes, inset=resolution / 2), raster)
+        fillets = _fill(_joint_fillets(lanes), raster)
+        raw = lane_surface | fillets
+        markings = _deduplicated_markings(lanes, raster, flares=fillets & (1 - lane_surface))
+        drivable = _road_surface(raw, raster, _solid_paint(markings, raster))
         boundaries = _drivable_boundaries(drivable, raster, spacing)
         dividers = _dividers(markings, drivable, raster)
         crossings = [_crossing_polygon(network, site, drivable, raster) for site in crossing_sites]
@@ -227,7 +216,10 @@ class RoadGeometry:
         )
         ids = part_owner[source]
         parts = [resample_or_empty(clipped, piece, num_points)]
-        classes, instance_ids = [self._classes[ids]], [ids]
+        # An element cut into several pieces (a road's outline: both edges in view) gives each
+        # its own instance: the k-th piece along the element gets id + k * (element count).
+        stride = self._crossing_id0 + len(self.crossings)
+        classes, instance_ids = [self._classes[ids]], [ids + _rank_within(ids) * stride]
         for k, poly in enumerate(self.crossings):
             inside = polyline.clip_polygon_to_box(frames.apply(to_ego, poly), box)
             if inside is not None:
@@ -241,6 +233,17 @@ class RoadGeometry:
         )
 
 
+def _rank_within(ids: np.ndarray) -> np.ndarray:
+    """(n,) how many earlier entries share each entry's value."""
+    order = np.argsort(ids, kind="stable")
+    sorted_ids = ids[order]
+    first = np.r_[0, np.flatnonzero(sorted_ids[1:] != sorted_ids[:-1]) + 1]
+    rank = np.arange(len(ids)) - np.repeat(first, np.diff(np.r_[first, len(ids)]))
+    out = np.empty_like(rank)
+    out[order] = rank
+    return out
+
+
 def resample_or_empty(points: np.ndarray, owner: np.ndarray, num: int) -> np.ndarray:
     if len(owner) == 0:
         return np.zeros((0, num, 2))
@@ -248,6 +251,23 @@ def resample_or_empty(points: np.ndarray, owner: np.ndarray, num: int) -> np.nda
 
 
 # ---------------------------------------------------------------------- helpers
+def _lane_polygons(lanes: list[LaneSample], inset: float) -> list[np.ndarray]:
+    """Each lane's surface in chunks, its sides moved ``inset`` towards the centre.
+
+    cv2.fillPoly fills every cell whose centre is within half a cell of the polygon, edges
+    rounded to the nearest centre, so a road whose edge lies on a cell border comes out one
+    cell too wide; moved in by half a cell, it fills exactly the cells whose centres are on
+    the road.
+    """
+    out = []
+    for lane in lanes:
+        half = 0.5 * np.linalg.norm(lane.sides[1] - lane.sides[0], axis=1, keepdims=True)
+        keep = np.clip(1.0 - inset / np.maximum(half, 1e-9), 0.0, 1.0)
+        left, right = (lane.center + keep * (side - lane.center) for side in lane.sides)
+        out += [np.concatenate([left[a : b + 1], right[a : b + 1][::-1]]) for a, b in _chunk_bounds(len(lane.center))]
+    return out
+
+
 def _chunk_bounds(n: int, size: int = _CHUNK) -> list[tuple[int, int]]:
     """Inclusive (start, end) index pairs covering 0..n-1 with one point of overlap."""
     return [(a, min(a + size, n - 1)) for a in range(0, max(n - 1, 1), size)]
@@ -286,10 +306,19 @@ def _chunk_index(points: np.ndarray, owner: np.ndarray) -> _ChunkIndex:
     return _ChunkIndex(centers, radii + 1.0, chunk_starts, chunk_starts + counts)
 
 
-def _deduplicated_markings(lanes: list[LaneSample], raster: _Raster) -> list[Marking]:
+def _fill(polygons: list[np.ndarray], raster: _Raster) -> np.ndarray:
+    """The union of the polygons on the raster, (rows, cols) uint8."""
+    mask = np.zeros(raster.shape, np.uint8)
+    for polygon in polygons:  # one call per polygon: a single call fills by parity, so overlaps would be holes
+        cv2.fillPoly(mask, [raster.fixed_point(polygon)], 1, cv2.LINE_8, shift=2)
+    return mask
+
+
+def _deduplicated_markings(lanes: list[LaneSample], raster: _Raster, flares: np.ndarray) -> list[Marking]:
+    mouths = _mouths(lanes, raster, flares)
     sides = [
-        (lane.sides[k], lane.line_types[k])
-        for lane in lanes
+        (lane.sides[k], lane.line_types[k], mouths[i, k])
+        for i, lane in enumerate(lanes)
         for k in (0, 1)
         if lane.line_types[k] in _LINE_PRIORITY
     ]
@@ -297,8 +326,8 @@ def _deduplicated_markings(lanes: list[LaneSample], raster: _Raster) -> list[Mar
     claimed = np.zeros(raster.shape, np.uint8)
     thickness = max(1, int(round(2 * DUPLICATE_TOLERANCE / raster.resolution)))
     markings = []
-    for points, line_type in sides:
-        free = raster.lookup(claimed, points) == 0
+    for points, line_type, mouth in sides:
+        free = (raster.lookup(claimed, points) == 0) & ~mouth
         for a, b in polyline.runs(free):
             if b - a >= 2:
                 markings.append(Marking(points[a:b], solid=line_type != LineType.STRIPED))
@@ -306,17 +335,146 @@ def _deduplicated_markings(lanes: list[LaneSample], raster: _Raster) -> list[Mar
     return markings
 
 
+MOUTH_PROBE = 0.6  # m beyond a painted side: where the road on the other side is looked for
+
+
+def _mouths(lanes: list[LaneSample], raster: _Raster, flares: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
+    """Per (lane, side), where the side opens onto a lane of another road that meets this
+    one at a node, or onto a joint's fillet beyond every lane (``flares``): a roundabout ring's edge across an entry or
+    exit mouth. highway-env paints those sides (the ring's outer line runs unbroken), but
+    traffic drives across them, so they are neither paint nor dividers."""
+    by_node: dict[str, list[int]] = {}
+    for i, lane in enumerate(lanes):
+        for node in lane.key[:2]:
+            by_node.setdefault(node, []).append(i)
+    out = {}
+    for i, lane in enumerate(lanes):
+        road = lane.key[:2]
+        joining = sorted({
+            j for node in road for j in by_node[node]
+            if lanes[j].key[:2] not in (road, road[::-1])
+        })
+        for k in (0, 1):
+            side = lane.sides[k]
+            outward = side - lane.center
+            probe = side + MOUTH_PROBE * outward / np.maximum(np.linalg.norm(outward, axis=1, keepdims=True), 1e-9)
+            mouth = raster.lookup(flares, probe) > 0
+            for j in joining:
+                mouth |= _on_lane(probe, lanes[j])
+            out[i, k] = mouth
+    return out
+
+
+def _on_lane(points: np.ndarray, lane: LaneSample) -> np.ndarray:
+    """(n,) whether points lie on the lane's surface: within half its width of its centre
+    line, beside it (not beyond either end)."""
+    a, b = lane.center[:-1], lane.center[1:]
+    d = b - a
+    len2 = np.maximum((d * d).sum(-1), 1e-12)
+    rel = points[:, None] - a[None]
+    u = (rel * d[None]).sum(-1) / len2[None]  # (n, segments)
+    closest = rel - np.clip(u, 0.0, 1.0)[..., None] * d[None]
+    dist = np.sqrt((closest * closest).sum(-1))
+    seg = dist.argmin(axis=1)
+    rows = np.arange(len(points))
+    half_width = 0.5 * np.linalg.norm(lane.sides[1] - lane.sides[0], axis=1)
+    beside = ((u[rows, seg] >= 0.0) | (seg > 0)) & ((u[rows, seg] <= 1.0) | (seg < len(d) - 1))
+    return beside & (dist[rows, seg] < half_width[seg])
+
+
+JOINT_REACH = 8.0  # m: a lane end and a successor start farther apart than this are not joined
+JOINT_ANGLE = np.deg2rad(60.0)  # a successor starts ahead of the end, within this of its direction
+JOINT_ALONG = 4.0  # m on either side of a joint that its fillet spans
+
+
+SEAMLESS_GAP, SEAMLESS_TURN = 0.1, np.deg2rad(3.0)  # a joint this tight needs no fillet
+
+
+def _turn(lane: LaneSample, nxt: LaneSample) -> float:
+    """The heading change (rad) across a joint, from the cross-sections at the lane's end
+    and the successor's start (exact tangents, where sampled segments would add curvature)."""
+    a, b = lane.sides[1][-1] - lane.sides[0][-1], nxt.sides[1][0] - nxt.sides[0][0]
+    return float(abs(np.arctan2(a[0] * b[1] - a[1] * b[0], a @ b)))
+
+
+def _joint_fillets(lanes: list[LaneSample]) -> list[np.ndarray]:
+    """Paving across each joint where a lane's successor starts off its end or at a kink:
+    the convex hull of the lane's last and the successor's first JOINT_ALONG metres.
+    Vehicles steer across these joints (highway-env's roundabout entries stop short of the
+    ring, with a kink), so their corners sweep pavement that a real road has there; without
+    it they run up to 0.7 m off the road at the entries."""
+    starts: dict[str, list[LaneSample]] = {}
+    for lane in lanes:
+        starts.setdefault(lane.key[0], []).append(lane)
+    out = []
+    for lane in lanes:
+        s = polyline.arc_length(lane.center)
+        last = int(np.searchsorted(s, s[-1] - JOINT_ALONG, side="right")) - 1
+        end = np.concatenate([side[max(last, 0) :] for side in lane.sides])
+        for nxt in starts.get(lane.key[1], []):
+            chord = nxt.center[0] - lane.center[-1]
+            gap = float(np.linalg.norm(chord))
+            if gap < SEAMLESS_GAP:
+                if _turn(lane, nxt) < SEAMLESS_TURN:
+                    continue
+            elif gap > JOINT_REACH or chord @ (lane.center[-1] - lane.center[-2]) < np.cos(JOINT_ANGLE) * gap * np.linalg.norm(lane.center[-1] - lane.center[-2]):
+                continue  # too far, or beside the end (a neighbouring lane's successor), not ahead of it
+            if nxt.key[:2] == lane.key[:2][::-1]:
+                continue
+            k = min(len(nxt.center) - 1, int(np.searchsorted(polyline.arc_length(nxt.center), JOINT_ALONG)))
+            ring = np.concatenate([end, nxt.sides[0][: k + 1], nxt.sides[1][: k + 1]])
+            out.append(cv2.convexHull(ring.astype(np.float32))[:, 0, :].astype(np.float64))
+    return out
+
+
+CRACK_KERNEL = 5  # cells (1 m): cracks up to this wide where two lanes meet are closed
 MAX_HOLE_AREA = 20.0  # m^2
+ISLAND_PAINT_SHARE = 0.5  # a hole or closed-up wedge this much edged by solid paint is an island
+_PAINT_REACH = 0.5  # m: how close to a solid line counts as edged by it
 
 
-def fill_small_holes(drivable: np.ndarray, raster: _Raster) -> None:
-    """Fill holes under MAX_HOLE_AREA in place."""
-    contours, hierarchy = cv2.findContours(drivable, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+def _solid_paint(markings: list[Marking], raster: _Raster) -> np.ndarray:
+    """(rows, cols) uint8: 1 within _PAINT_REACH of a solid painted line."""
+    mask = np.zeros(raster.shape, np.uint8)
+    thickness = max(1, int(round(2 * _PAINT_REACH / raster.resolution)))
+    lines = [raster.fixed_point(m.points) for m in markings if m.solid]
+    cv2.polylines(mask, lines, False, 1, thickness, cv2.LINE_8, shift=2)
+    return mask
+
+
+def _road_surface(raw: np.ndarray, raster: _Raster, solid: np.ndarray) -> np.ndarray:
+    """The lane surfaces with cracks closed and junction slivers paved, islands kept.
+
+    Closing cracks (up to ~1 m, where two lanes meet at slightly different widths or
+    headings) also fills the pointed tip of every island; a closed-up region edged by solid
+    paint over most of its cells is such a tip and is opened again. Holes under
+    MAX_HOLE_AREA are the slivers that lanes crossing a junction leave between them and are
+    paved, unless solid paint edges most of their outline: then they are islands (a Town
+    roundabout's small splitter islands).
+    """
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (CRACK_KERNEL, CRACK_KERNEL))
+    closed = cv2.morphologyEx(raw, cv2.MORPH_CLOSE, kernel)
+    count, labels = cv2.connectedComponents(closed & (1 - raw), connectivity=8)
+    if count > 1:
+        painted = np.bincount(labels.ravel(), weights=solid.ravel(), minlength=count)
+        share = painted / np.maximum(np.bincount(labels.ravel(), minlength=count), 1)
+        tips = share >= ISLAND_PAINT_SHARE
+        tips[0] = False
+        closed[tips[labels]] = 0
+    fill_small_holes(closed, raster, keep=solid)
+    return closed
+
+
+def fill_small_holes(drivable: np.ndarray, raster, keep: np.ndarray | None = None) -> None:
+    """Fill holes under MAX_HOLE_AREA in place; with ``keep``, not those whose outline lies
+    mostly (ISLAND_PAINT_SHARE) on it."""
+    contours, hierarchy = cv2.findContours(drivable, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if hierarchy is None:
         return
     holes = [
         c for c, (_, _, _, parent) in zip(contours, hierarchy[0])
         if parent >= 0 and abs(cv2.contourArea(c)) * raster.resolution**2 < MAX_HOLE_AREA
+        and (keep is None or keep[c[:, 0, 1], c[:, 0, 0]].mean() < ISLAND_PAINT_SHARE)
     ]
     cv2.drawContours(drivable, holes, -1, 1, thickness=cv2.FILLED)
 
