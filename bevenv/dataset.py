@@ -81,6 +81,19 @@ def future_trajectories(states: list[WorldState], t: int, track_ids: np.ndarray,
     return xy, valid
 
 
+def agent_cues(states: list[WorldState], track_ids: np.ndarray) -> dict[str, np.ndarray]:
+    """The intent ground truth (bevenv.signals codes) of each frame's agents: (frames, N)
+    arrays in the agents' padded order, 0 / False on padding rows."""
+    out = {name: np.zeros(track_ids.shape, dtype) for name, dtype in
+           (("signal", np.int8), ("indicator_lit", bool), ("braking", bool), ("next_turn", np.int8))}
+    for f, (state, ids) in enumerate(zip(states, track_ids)):
+        rows = state.index_of(ids)
+        ok = (rows >= 0) & (ids >= 0)
+        for name, arr in out.items():
+            arr[f, ok] = getattr(state, name)[rows[ok]]
+    return out
+
+
 def _encode_png(images: np.ndarray) -> list[bytes]:
     return [cv2.imencode(".png", img[..., ::-1])[1].tobytes() for img in images]
 
@@ -120,6 +133,8 @@ def rollout_shard(spec: DatasetSpec, scenario: str, seed: int) -> dict[str, np.n
     }
     for key in ("track_ids", "xy", "heading", "velocity", "size", "valid"):
         out[f"agents_{key}"] = stack(lambda o: o["agents"][key])
+    for key, value in agent_cues([states[t] for t in keep], out["agents_track_ids"]).items():
+        out[f"agents_{key}"] = value
     if "map" in observations[0]:
         for key in ("points", "classes", "instance_ids", "mask"):
             out[f"map_{key}"] = stack(lambda o: o["map"][key])

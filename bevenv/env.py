@@ -31,6 +31,8 @@ from .render.cameras import VEHICLE_HEIGHT, Boxes, CameraRenderer
 from .render.ground import GroundCanvas
 from .render.topdown import camera_mosaic, compose, topdown_panel
 from .scenarios import Scenario, get_scenario
+from . import signals
+from .signals import SignalConfig, SignalTracker
 from .types import HISTORY_STEPS, MAP_POINTS, STEP_SECONDS, MapClass, VectorMap
 from .world import History, TrackIds, WorldState, snapshot
 
@@ -90,6 +92,12 @@ class EnvConfig:
     # and datasets, where the ego should drive like the traffic around it).
     ego: str = "agent"
     substeps: int = 1  # simulation steps per 10 Hz step
+    # Turn indicators and brake lights (bevenv.signals); they change only the images and the
+    # world state's intent fields.
+    signal_lead_time: float = SignalConfig.signal_lead_time
+    signal_never_fraction: float = SignalConfig.signal_never_fraction
+    signal_late_fraction: float = SignalConfig.signal_late_fraction
+    brake_threshold: float = SignalConfig.brake_threshold
     highway_config: dict = field(default_factory=dict)  # passed through to highway-env
 
     @classmethod
@@ -115,11 +123,16 @@ class EnvConfig:
             lo, hi = getattr(self, name)
             if not lo < 0 < hi:
                 raise ValueError(f"{name} must be (low, high) with low < 0 < high, got {(lo, hi)}")
+        self.signal_config().validate()
         if not isinstance(self.highway_config, dict):
             raise ValueError(f"highway_config must be a dict of highway-env options, got {type(self.highway_config).__name__}")
         reserved = [k for k in _RESERVED_HIGHWAY_KEYS if k in self.highway_config]
         if reserved:
             raise ValueError(f"highway_config may not set {reserved}: bevenv steps at 10 Hz with its own observation; use substeps")
+
+    def signal_config(self) -> SignalConfig:
+        return SignalConfig(signal_lead_time=self.signal_lead_time, signal_never_fraction=self.signal_never_fraction,
+                            signal_late_fraction=self.signal_late_fraction, brake_threshold=self.brake_threshold)
 
     def rig(self) -> CameraRig:
         if isinstance(self.cameras, CameraRig):
@@ -151,6 +164,7 @@ class BevEnv(gym.Env):
         self._intrinsics = self._renderer.intrinsics
         self._cam_to_ego = self._renderer.cam_to_ego
         self._tracks = TrackIds()
+        self._signals = SignalTracker(self.config.signal_config(), STEP_SECONDS)
         self._history = History(HISTORY_STEPS)
         self._geometry: RoadGeometry | None = None
         self._canvas: GroundCanvas | None = None
@@ -230,6 +244,8 @@ class BevEnv(gym.Env):
             _hand_ego_to_autopilot(self._sim)
         self._step = 0
         self._tracks.reset(self._sim.vehicle)
+        # Driver styles come from the episode's seed, so they repeat in every process.
+        self._signals.reset(int(self.np_random.integers(2**31)))
         self._history.reset()
         timings = {"sim": (time.perf_counter() - start) * 1e3}
         obs, info = self._observe(timings)
@@ -281,7 +297,9 @@ class BevEnv(gym.Env):
         c = self.config
         t0 = time.perf_counter()
         ego = self._sim.vehicle
-        state = snapshot(self._step, ego, self._sim.road.vehicles, self._tracks)
+        network = self._sim.road.network
+        state = snapshot(self._step, ego, self._sim.road.vehicles, self._tracks,
+                         lambda vehicles, ids: self._signals.update(self._step, vehicles, ids, network))
         self._history.append(state)
         agents = self._history.agent_history(self._history.select_agents(c.max_agents, c.agent_radius))
         t1 = time.perf_counter()
@@ -322,6 +340,7 @@ class BevEnv(gym.Env):
             width=size[:, 1],
             height=np.full(len(xy), VEHICLE_HEIGHT),
             colors=np.array(colors, np.uint8).reshape(-1, 3),
+            lamps=np.concatenate([_lamp_states(state)[1:], np.zeros((len(objects), 3), bool)]),
         )
 
     def _pad_map(self, vmap: VectorMap) -> dict:
@@ -340,6 +359,12 @@ class BevEnv(gym.Env):
         ids = np.full(m, -1, np.int64)
         ids[:n] = vmap.instance_ids
         return {"points": points, "classes": classes, "instance_ids": ids, "mask": np.arange(m) < n}
+
+
+def _lamp_states(state: WorldState) -> np.ndarray:
+    """(V, 3) bool: left indicator, right indicator and brake lights lit, per vehicle."""
+    lit = state.indicator_lit
+    return np.stack([lit & (state.signal == signals.LEFT), lit & (state.signal == signals.RIGHT), state.braking], 1)
 
 
 def idle_action(space: gym.Space):

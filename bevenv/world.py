@@ -10,11 +10,16 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, fields
+from typing import Callable
 
 import numpy as np
 
 from . import frames
+from .signals import VehicleSignals
 from .types import HISTORY_STEPS, AgentHistory
+
+
+_CUE_DTYPES = {"signal": np.int8, "indicator_lit": bool, "braking": bool, "next_turn": np.int8}
 
 
 @dataclass(frozen=True)
@@ -28,6 +33,18 @@ class WorldState:
     velocity: np.ndarray  # (V, 2) float64
     size: np.ndarray  # (V, 2) length, width
     crashed: np.ndarray  # (V,) bool
+    # Intent cues (bevenv.signals has the codes: 0 none, 1 left, 2 right); all off when
+    # not given, so states built without them (tests, logs from older versions) still work.
+    signal: np.ndarray | None = None  # (V,) int8: the turn indicator switched on
+    indicator_lit: np.ndarray | None = None  # (V,) bool: its lamps lit this step (they blink)
+    braking: np.ndarray | None = None  # (V,) bool: brake lights on
+    next_turn: np.ndarray | None = None  # (V,) int8: the route's next turn, signalled or not
+
+    def __post_init__(self):
+        n = len(self.track_ids)
+        for name, dtype in _CUE_DTYPES.items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.zeros(n, dtype))
 
     def as_dict(self) -> dict:
         """Plain arrays (for ``info``, where Gymnasium compares and vector envs merge)."""
@@ -35,7 +52,7 @@ class WorldState:
 
     @classmethod
     def from_dict(cls, data: dict) -> "WorldState":
-        return cls(**{f.name: data[f.name] for f in fields(cls)})
+        return cls(**{f.name: data[f.name] for f in fields(cls) if f.name in data or f.name not in _CUE_DTYPES})
 
     @property
     def ego_pose(self) -> np.ndarray:
@@ -63,17 +80,26 @@ class TrackIds:
         return self._ids[vehicle]
 
 
-def snapshot(step: int, ego, vehicles, track_ids: TrackIds) -> WorldState:
+def snapshot(step: int, ego, vehicles, track_ids: TrackIds,
+             signals: Callable[[list, np.ndarray], VehicleSignals] | None = None) -> WorldState:
+    """The vehicles as arrays, the ego first; ``signals`` gives their intent cues (none
+    when it is None)."""
     others = [v for v in vehicles if v is not ego]
     ordered = [ego] + sorted(others, key=track_ids)
+    ids = np.array([track_ids(v) for v in ordered], np.int64)
+    cues = signals(ordered, ids) if signals is not None else VehicleSignals(None, None, None, None)
     return WorldState(
         step=step,
-        track_ids=np.array([track_ids(v) for v in ordered], np.int64),
+        track_ids=ids,
         xy=np.array([v.position for v in ordered], np.float64).reshape(-1, 2),
         heading=np.array([v.heading for v in ordered], np.float64),
         velocity=np.array([v.velocity for v in ordered], np.float64).reshape(-1, 2),
         size=np.array([[v.LENGTH, v.WIDTH] for v in ordered], np.float64).reshape(-1, 2),
         crashed=np.array([bool(v.crashed) for v in ordered]),
+        signal=cues.signal,
+        indicator_lit=cues.lit,
+        braking=cues.braking,
+        next_turn=cues.next_turn,
     )
 
 

@@ -35,6 +35,12 @@ def test_frames_match_the_env(dataset):
         np.testing.assert_array_equal(frame["agents_xy"], observations[t]["agents"]["xy"])
         np.testing.assert_array_equal(frame["map_points"], observations[t]["map"]["points"])
         np.testing.assert_allclose(frame["ego_pose"], observations[t]["ego_pose"])
+        # The intent ground truth of each agent row is the world state's for that track.
+        ids = frame["agents_track_ids"]
+        rows = states[t].index_of(ids[ids >= 0])
+        for cue in ("signal", "indicator_lit", "braking", "next_turn"):
+            np.testing.assert_array_equal(frame[f"agents_{cue}"][ids >= 0], getattr(states[t], cue)[rows])
+            assert not frame[f"agents_{cue}"][ids < 0].any()
     # Futures: the ego's next position, seen from the frame at t; padding rows never valid.
     frame = ds[5]
     assert frame["future_valid"][0].all()

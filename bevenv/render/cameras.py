@@ -23,6 +23,7 @@ from .. import frames
 from ..camera import NEAR_PLANE, CameraRig
 from . import palette
 from .ground import GroundCanvas
+from .lamps import LAMP_FACE, draw_lamps, lamp_centres, lamp_colours
 
 VEHICLE_HEIGHT = 1.5  # m: highway-env vehicles have no height
 # Corner order: bottom (front-left, rear-left, rear-right, front-right), then top.
@@ -42,6 +43,7 @@ class Boxes:
     width: np.ndarray  # (V,)
     height: np.ndarray  # (V,)
     colors: np.ndarray  # (V, 3) uint8
+    lamps: np.ndarray | None = None  # (V, 3) bool: left indicator, right indicator, brake lit; None: no lamps
 
     def corners(self) -> np.ndarray:
         """(V, 8, 3) box corners in the ego frame."""
@@ -129,7 +131,7 @@ class CameraRenderer:
         images = np.empty((len(self._cams), h, w, 3), np.uint8)
         depth = np.empty((len(self._cams), h, w), np.float32) if self.depth else None
         canvas_to_ego = frames.world_to_ego_matrix(ego_xy, ego_heading) @ np.linalg.inv(canvas.world_to_pixel())
-        visible_boxes = self._visible_boxes(boxes.corners(), boxes.colors.astype(np.float64))
+        visible_boxes = self._visible_boxes(boxes)
         for k, cam in enumerate(self._cams):
             img = images[k]
             img[: cam.row0] = cam.sky[: cam.row0]
@@ -148,10 +150,11 @@ class CameraRenderer:
                 self._draw_box(cam, img, None if depth is None else depth[k], view)
         return images, depth
 
-    def _visible_boxes(self, corners: np.ndarray, colors: np.ndarray) -> list[list[_BoxView]]:
+    def _visible_boxes(self, boxes: Boxes) -> list[list[_BoxView]]:
         """Per camera, far to near, the boxes in view; all the per-box geometry that does not
         depend on clipping is computed here at once for every camera and box."""
         out = [[] for _ in self._cams]
+        corners, colors = boxes.corners(), boxes.colors.astype(np.float64)
         if len(corners) == 0:
             return out
         w = self.rig.width
@@ -168,9 +171,24 @@ class CameraRenderer:
         in_view = straddles | ((px[..., 0].max(axis=2) >= 0) & (px[..., 0].min(axis=2) < w))
         visible = (z.max(axis=2) > NEAR_PLANE) & (distance < self.max_distance) & in_view
         fixed = np.rint(px * 8).astype(np.int32)
+        lamp_pts, lamp_shown, lamp_colour = self._lamps(boxes, front)
         for k, v in zip(*np.nonzero(visible)):
-            out[k].append((distance[k, v], _BoxView(cam_pts[k, v], None if straddles[k, v] else fixed[k, v], front[k, v], colors[v])))
+            shown = lamp_shown[k, v]
+            out[k].append((distance[k, v], _BoxView(cam_pts[k, v], None if straddles[k, v] else fixed[k, v], front[k, v], colors[v],
+                                                    lamp_pts[k, v][shown], lamp_colour[v][shown])))
         return [[view for _, view in sorted(views, key=lambda d: -d[0])] for views in out]
+
+    def _lamps(self, boxes: Boxes, front: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Camera-frame lamp centres (K, V, L, 3), whether each is drawn (K, V, L: on, on a
+        face turned to the camera, in front of it) and its colour (V, L, 3)."""
+        k, v = front.shape[:2]
+        if boxes.lamps is None:
+            return np.zeros((k, v, 0, 3)), np.zeros((k, v, 0), bool), np.zeros((v, 0, 3))
+        centres = lamp_centres(boxes.xy, boxes.yaw, boxes.length, boxes.width, boxes.height)
+        pts = centres[None] @ self._R[:, None] - self._t_cam[:, None, None, :]
+        drawn, colour = lamp_colours(np.asarray(boxes.lamps, bool))
+        shown = drawn[None] & front[:, :, LAMP_FACE] & (pts[..., 2] > NEAR_PLANE)
+        return pts, shown, colour
 
     def _draw_box(self, cam: _CameraModel, img: np.ndarray, depth: np.ndarray | None, view: _BoxView) -> None:
         faces = np.flatnonzero(view.front)
@@ -188,6 +206,8 @@ class CameraRenderer:
         for polygon, shade in zip(polygons, _FACE_SHADE[faces]):
             cv2.fillPoly(img, [polygon], (view.color * shade).tolist(), cv2.LINE_AA, 3)
         cv2.polylines(img, polygons, True, (view.color * _EDGE_SHADE).tolist(), 1, cv2.LINE_AA, 3)
+        if len(view.lamps):
+            draw_lamps(img, cam.K, view.lamps, view.lamp_colours)
         if depth is not None:
             for i, polygon in zip(faces, polygons):
                 _paint_plane_depth(depth, cam.rays, view.corners[_FACE_INDEX[i]], polygon / 8.0, (img.shape[1], img.shape[0]))
@@ -199,6 +219,8 @@ class _BoxView:
     fixed_corners: np.ndarray | None  # (8, 2) cv2 fixed-point pixels; None when clipped
     front: np.ndarray  # (5,) bool: faces turned towards the camera
     color: np.ndarray  # (3,) float
+    lamps: np.ndarray  # (n, 3) camera-frame centres of the lamps to draw
+    lamp_colours: np.ndarray  # (n, 3) float
 
 
 def _paint_plane_depth(depth: np.ndarray, rays: np.ndarray, quad: np.ndarray, px: np.ndarray, size: tuple[int, int]) -> None:
