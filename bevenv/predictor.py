@@ -18,7 +18,7 @@ import numpy as np
 
 from .types import FUTURE_STEPS, NUM_MODES, AgentHistory, CameraFrame, Forecast, VectorMap
 
-INPUTS = ("history", "vector_map", "map_uncertainty", "bev", "cameras")
+INPUTS = ("history", "vector_map", "map_uncertainty", "bev", "cameras", "signals")
 ENTRY_POINT_GROUP = "bevenv.predictors"
 PROBABILITY_TOLERANCE = 1e-4
 
@@ -36,6 +36,9 @@ class PredictionInputs:
     vector_map: VectorMap | None = None  # with laplace_scale only if map_uncertainty is asked for
     bev: np.ndarray | None = None  # (C, H, W) BEV features from the perception module
     cameras: CameraFrame | None = None
+    # Privileged: the turn indicator each history row has switched on (bevenv.signals codes),
+    # read from the world state, for oracles that bound what the lamps can tell.
+    signals: np.ndarray | None = None  # (N,) int8
 
 
 class Predictor(abc.ABC):

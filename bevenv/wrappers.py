@@ -22,6 +22,7 @@ from .observation import agent_history, camera_frame, vector_map
 from .perception import Perception
 from .predictor import INPUTS, Predictor, PredictionInputs, make_predictor, validate_forecast
 from .types import AgentHistory, CameraFrame, Forecast, VectorMap
+from .world import WorldState
 
 MAP_SOURCES = ("gt", "perception")
 MAP_INPUTS = frozenset({"vector_map", "map_uncertainty"})
@@ -55,6 +56,12 @@ def _map_view(vmap: VectorMap, uncertainty: bool, source: str, predictor: str) -
     if source == "gt":
         return replace(vmap, laplace_scale=np.zeros_like(vmap.points))
     raise ValueError(f"predictor {predictor!r} requires map_uncertainty but the perception decoder gave no laplace_scale")
+
+
+def history_signals(history: AgentHistory, world_state: WorldState) -> np.ndarray:
+    """(N,) int8: the indicator each history row has switched on now (0 where absent)."""
+    rows = world_state.index_of(history.track_ids)
+    return np.where(rows >= 0, world_state.signal[np.maximum(rows, 0)], 0).astype(np.int8)
 
 
 class ForecastingModule:
@@ -114,14 +121,16 @@ class ForecastingModule:
         if self.perception is not None:
             self.perception.reset()
 
-    def __call__(self, obs: dict) -> ModuleOutput:
+    def __call__(self, obs: dict, world_state: WorldState | None = None) -> ModuleOutput:
+        """Forecasts for one observation; ``world_state`` (the step's ``info["world_state"]``)
+        is needed only by predictors that require the privileged ``signals``."""
         history = agent_history(obs)
         targets = in_range_targets(history, self.x_range, self.y_range)
         cameras = camera_frame(obs, self.camera_names) if self._needs_cameras else None
         bev, vmap, timings = self._perceive(obs, cameras)
         forecasts, predict_ms = {}, {}
         for name, predictor in self.predictors.items():
-            inputs = self._inputs(name, predictor, history, targets, vmap, bev, cameras)
+            inputs = self._inputs(name, predictor, history, targets, vmap, bev, cameras, world_state)
             start = time.perf_counter()
             forecast = predictor.predict(inputs)
             predict_ms[name] = (time.perf_counter() - start) * 1e3
@@ -145,14 +154,18 @@ class ForecastingModule:
         return bev, vmap, timings
 
     def _inputs(self, name: str, predictor: Predictor, history: AgentHistory, targets: np.ndarray,
-                vmap: VectorMap | None, bev: np.ndarray | None, cameras: CameraFrame | None) -> PredictionInputs:
+                vmap: VectorMap | None, bev: np.ndarray | None, cameras: CameraFrame | None,
+                world_state: WorldState | None) -> PredictionInputs:
         needs = predictor.requires
+        if "signals" in needs and world_state is None:
+            raise ValueError(f"predictor {name!r} requires the privileged signals: call the module with the step's world state")
         return PredictionInputs(
             history=history,
             target_ids=targets,
             vector_map=_map_view(vmap, "map_uncertainty" in needs, self.map_source, name) if needs & MAP_INPUTS else None,
             bev=bev if "bev" in needs else None,
             cameras=cameras if "cameras" in needs else None,
+            signals=history_signals(history, world_state) if "signals" in needs else None,
         )
 
 
@@ -183,7 +196,7 @@ class ForecastingWrapper(gym.Wrapper):
         return obs, reward, terminated, truncated, self._with_forecast(obs, info)
 
     def _with_forecast(self, obs: dict, info: dict) -> dict:
-        out = self.module(obs)
+        out = self.module(obs, WorldState.from_dict(info["world_state"]))
         name = self.predictor_name
         timings = {**self.env.unwrapped.last_timings, **out.timings, "predict": out.predict_ms[name]}
         return {**info, "forecast": out.forecasts[name], "timings": timings}

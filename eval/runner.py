@@ -63,8 +63,9 @@ def run_episode(task: EpisodeTask, predictors: Mapping[str, Predictor]) -> list[
     timings: dict[str, dict[str, list[float]]] = {name: {} for name in predictors}
 
     def observe(obs: dict, info: dict) -> None:
-        out = module(obs)
-        scorer.add(WorldState.from_dict(info["world_state"]), out.forecasts)
+        state = WorldState.from_dict(info["world_state"])
+        out = module(obs, state)
+        scorer.add(state, out.forecasts)
         for name in predictors:
             for stage, ms in {**env.last_timings, **out.timings, "predict": out.predict_ms[name]}.items():
                 timings[name].setdefault(stage, []).append(ms)
