@@ -131,7 +131,7 @@ def rollout_shard(spec: DatasetSpec, scenario: str, seed: int) -> dict[str, np.n
         "future_xy": np.stack(futures),
         "future_valid": np.stack(future_valid),
     }
-    for key in ("track_ids", "xy", "heading", "velocity", "size", "valid"):
+    for key in ("track_ids", "xy", "heading", "velocity", "size", "category", "valid"):
         out[f"agents_{key}"] = stack(lambda o: o["agents"][key])
     for key, value in agent_cues([states[t] for t in keep], out["agents_track_ids"]).items():
         out[f"agents_{key}"] = value

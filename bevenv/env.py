@@ -33,6 +33,7 @@ from .render.topdown import camera_mosaic, compose, topdown_panel
 from .scenarios import Scenario, get_scenario
 from . import signals
 from .signals import SignalConfig, SignalTracker
+from .vehicle_types import CATEGORIES, MIXES, VehicleTypes
 from .types import HISTORY_STEPS, MAP_POINTS, STEP_SECONDS, MapClass, VectorMap
 from .world import History, TrackIds, WorldState, snapshot
 
@@ -98,6 +99,8 @@ class EnvConfig:
     signal_never_fraction: float = SignalConfig.signal_never_fraction
     signal_late_fraction: float = SignalConfig.signal_late_fraction
     brake_threshold: float = SignalConfig.brake_threshold
+    # "cars": highway-env's 5 x 2 m for all; "mixed": cars, vans, trucks, buses (bevenv.vehicle_types).
+    vehicle_mix: str = "cars"
     highway_config: dict = field(default_factory=dict)  # passed through to highway-env
 
     @classmethod
@@ -124,6 +127,8 @@ class EnvConfig:
             if not lo < 0 < hi:
                 raise ValueError(f"{name} must be (low, high) with low < 0 < high, got {(lo, hi)}")
         self.signal_config().validate()
+        if self.vehicle_mix not in MIXES:
+            raise ValueError(f"vehicle_mix must be one of {list(MIXES)}, got {self.vehicle_mix!r}")
         if not isinstance(self.highway_config, dict):
             raise ValueError(f"highway_config must be a dict of highway-env options, got {type(self.highway_config).__name__}")
         reserved = [k for k in _RESERVED_HIGHWAY_KEYS if k in self.highway_config]
@@ -165,6 +170,7 @@ class BevEnv(gym.Env):
         self._cam_to_ego = self._renderer.cam_to_ego
         self._tracks = TrackIds()
         self._signals = SignalTracker(self.config.signal_config(), STEP_SECONDS)
+        self._types = VehicleTypes(self.config.vehicle_mix)
         self._history = History(HISTORY_STEPS)
         self._geometry: RoadGeometry | None = None
         self._canvas: GroundCanvas | None = None
@@ -214,6 +220,7 @@ class BevEnv(gym.Env):
                 "heading": box(np.pi, n, t),
                 "velocity": box(1e3, n, t, 2),
                 "size": spaces.Box(0.0, 100.0, (n, 2), np.float32),
+                "category": spaces.Box(0, len(CATEGORIES) - 1, (n,), np.int8),
                 "valid": spaces.Box(0, 1, (n, t), np.bool_),
             }),
             "ego_pose": spaces.Box(-1e7, 1e7, (3,), np.float64),
@@ -245,7 +252,9 @@ class BevEnv(gym.Env):
         self._step = 0
         self._tracks.reset(self._sim.vehicle)
         # Driver styles come from the episode's seed, so they repeat in every process.
-        self._signals.reset(int(self.np_random.integers(2**31)))
+        episode_seed = int(self.np_random.integers(2**31))
+        self._signals.reset(episode_seed)
+        self._types.reset(episode_seed)
         self._history.reset()
         timings = {"sim": (time.perf_counter() - start) * 1e3}
         obs, info = self._observe(timings)
@@ -299,12 +308,13 @@ class BevEnv(gym.Env):
         ego = self._sim.vehicle
         network = self._sim.road.network
         state = snapshot(self._step, ego, self._sim.road.vehicles, self._tracks,
-                         lambda vehicles, ids: self._signals.update(self._step, vehicles, ids, network))
+                         lambda vehicles, ids: self._vehicle_extras(vehicles, ids, network))
         self._history.append(state)
         agents = self._history.agent_history(self._history.select_agents(c.max_agents, c.agent_radius))
         t1 = time.perf_counter()
+        rows = state.index_of(agents.track_ids)
         obs = {
-            "agents": _pad_agents(agents, c.max_agents),
+            "agents": {**_pad_agents(agents, c.max_agents), "category": _pad(state.category[rows], c.max_agents)},
             "ego_pose": state.ego_pose,
             "timestamp": np.array(self._step * STEP_SECONDS, np.float64),
         }
@@ -325,6 +335,11 @@ class BevEnv(gym.Env):
         info = {"step": self._step, "timestamp": self._step * STEP_SECONDS, "world_state": state.as_dict()}
         return obs, info
 
+    def _vehicle_extras(self, vehicles: list, ids: np.ndarray, network) -> dict[str, np.ndarray]:
+        category, height = self._types.update(vehicles, ids)
+        cues = self._signals.update(self._step, vehicles, ids, network)
+        return {**{f.name: getattr(cues, f.name) for f in fields(cues)}, "category": category, "height": height}
+
     def _boxes(self, state: WorldState) -> Boxes:
         """Every vehicle but the ego (the cameras ride on it), plus static obstacles."""
         to_ego = frames.world_to_ego_matrix(state.xy[0], state.heading[0])
@@ -338,7 +353,7 @@ class BevEnv(gym.Env):
             yaw=frames.world_to_ego_heading(heading, state.heading[0]),
             length=size[:, 0],
             width=size[:, 1],
-            height=np.full(len(xy), VEHICLE_HEIGHT),
+            height=np.concatenate([state.height[1:], np.full(len(objects), VEHICLE_HEIGHT)]),
             colors=np.array(colors, np.uint8).reshape(-1, 3),
             lamps=np.concatenate([_lamp_states(state)[1:], np.zeros((len(objects), 3), bool)]),
         )
@@ -387,13 +402,15 @@ def _hand_ego_to_autopilot(sim) -> None:
     sim.action_type.controlled_vehicle = auto
 
 
-def _pad_agents(agents, n: int) -> dict:
-    k = agents.num_agents
-    def pad(a, fill=0):
-        out = np.full((n,) + a.shape[1:], fill, a.dtype)
-        out[:k] = a
-        return out
+def _pad(a: np.ndarray, n: int, fill=0) -> np.ndarray:
+    """``a`` (k, ...) padded with ``fill`` to n rows."""
+    out = np.full((n,) + a.shape[1:], fill, a.dtype)
+    out[: len(a)] = a
+    return out
 
+
+def _pad_agents(agents, n: int) -> dict:
+    pad = lambda a, fill=0: _pad(a, n, fill)
     return {
         "track_ids": pad(agents.track_ids, -1),
         "xy": pad(agents.xy),

@@ -78,7 +78,7 @@ class VehicleSignals:
     """The signalling state of V vehicles at one step, in the order they were given."""
 
     signal: np.ndarray  # (V,) int8: NONE / LEFT / RIGHT, the indicator switched on
-    lit: np.ndarray  # (V,) bool: the indicator's lamps are lit this step (blink phase)
+    indicator_lit: np.ndarray  # (V,) bool: the indicator's lamps are lit this step (blink phase)
     braking: np.ndarray  # (V,) bool: brake lights on
     next_turn: np.ndarray  # (V,) int8: NONE / LEFT / RIGHT, the route's next turn
 

@@ -15,11 +15,13 @@ from typing import Callable
 import numpy as np
 
 from . import frames
-from .signals import VehicleSignals
+from .vehicle_types import DEFAULT_HEIGHT
 from .types import HISTORY_STEPS, AgentHistory
 
 
-_CUE_DTYPES = {"signal": np.int8, "indicator_lit": bool, "braking": bool, "next_turn": np.int8}
+# Per-vehicle fields beyond highway-env's kinematics, and their values when not given.
+_EXTRA_FIELDS = {"signal": (np.int8, 0), "indicator_lit": (bool, False), "braking": (bool, False),
+                 "next_turn": (np.int8, 0), "category": (np.int8, 0), "height": (np.float64, DEFAULT_HEIGHT)}
 
 
 @dataclass(frozen=True)
@@ -33,18 +35,21 @@ class WorldState:
     velocity: np.ndarray  # (V, 2) float64
     size: np.ndarray  # (V, 2) length, width
     crashed: np.ndarray  # (V,) bool
-    # Intent cues (bevenv.signals has the codes: 0 none, 1 left, 2 right); all off when
-    # not given, so states built without them (tests, logs from older versions) still work.
+    # Intent cues (bevenv.signals has the codes: 0 none, 1 left, 2 right) and vehicle
+    # categories (bevenv.vehicle_types); defaults when not given, so that states built
+    # without them (tests, logs from older versions) still work.
     signal: np.ndarray | None = None  # (V,) int8: the turn indicator switched on
     indicator_lit: np.ndarray | None = None  # (V,) bool: its lamps lit this step (they blink)
     braking: np.ndarray | None = None  # (V,) bool: brake lights on
     next_turn: np.ndarray | None = None  # (V,) int8: the route's next turn, signalled or not
+    category: np.ndarray | None = None  # (V,) int8: car, van, truck, bus
+    height: np.ndarray | None = None  # (V,) m
 
     def __post_init__(self):
         n = len(self.track_ids)
-        for name, dtype in _CUE_DTYPES.items():
+        for name, (dtype, value) in _EXTRA_FIELDS.items():
             if getattr(self, name) is None:
-                object.__setattr__(self, name, np.zeros(n, dtype))
+                object.__setattr__(self, name, np.full(n, value, dtype))
 
     def as_dict(self) -> dict:
         """Plain arrays (for ``info``, where Gymnasium compares and vector envs merge)."""
@@ -52,7 +57,7 @@ class WorldState:
 
     @classmethod
     def from_dict(cls, data: dict) -> "WorldState":
-        return cls(**{f.name: data[f.name] for f in fields(cls) if f.name in data or f.name not in _CUE_DTYPES})
+        return cls(**{f.name: data[f.name] for f in fields(cls) if f.name in data or f.name not in _EXTRA_FIELDS})
 
     @property
     def ego_pose(self) -> np.ndarray:
@@ -81,13 +86,13 @@ class TrackIds:
 
 
 def snapshot(step: int, ego, vehicles, track_ids: TrackIds,
-             signals: Callable[[list, np.ndarray], VehicleSignals] | None = None) -> WorldState:
-    """The vehicles as arrays, the ego first; ``signals`` gives their intent cues (none
-    when it is None)."""
+             extras: Callable[[list, np.ndarray], dict[str, np.ndarray]] | None = None) -> WorldState:
+    """The vehicles as arrays, the ego first. ``extras`` gives per-vehicle fields beyond
+    the kinematics (intent cues, categories) and may resize vehicles, so it runs first."""
     others = [v for v in vehicles if v is not ego]
     ordered = [ego] + sorted(others, key=track_ids)
     ids = np.array([track_ids(v) for v in ordered], np.int64)
-    cues = signals(ordered, ids) if signals is not None else VehicleSignals(None, None, None, None)
+    more = extras(ordered, ids) if extras is not None else {}
     return WorldState(
         step=step,
         track_ids=ids,
@@ -96,10 +101,7 @@ def snapshot(step: int, ego, vehicles, track_ids: TrackIds,
         velocity=np.array([v.velocity for v in ordered], np.float64).reshape(-1, 2),
         size=np.array([[v.LENGTH, v.WIDTH] for v in ordered], np.float64).reshape(-1, 2),
         crashed=np.array([bool(v.crashed) for v in ordered]),
-        signal=cues.signal,
-        indicator_lit=cues.lit,
-        braking=cues.braking,
-        next_turn=cues.next_turn,
+        **more,
     )
 
 

@@ -6,8 +6,9 @@ GRASS = (96, 118, 76)
 ASPHALT = (72, 72, 78)
 PAINT = (235, 235, 230)
 EGO = (230, 80, 60)
+# Body colours: none within 40 (on its most different channel) of asphalt or grass.
 VEHICLES = (
-    (200, 60, 60), (60, 110, 200), (220, 200, 70), (230, 230, 230), (40, 40, 45),
+    (200, 60, 60), (60, 110, 200), (220, 200, 70), (230, 230, 230), (18, 20, 26),
     (120, 170, 90), (190, 120, 60), (150, 90, 170), (90, 180, 190), (170, 170, 175),
 )
 MAP_CLASSES = {  # by MapClass value, for the top-down panel
