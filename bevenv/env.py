@@ -27,11 +27,12 @@ from .camera import NUSCENES_CAMERAS, CameraRig, DEFAULT_IMAGE_SIZE
 from .gt_map import RoadGeometry
 from .observation import agent_history, vector_map
 from .render import palette
-from .render.cameras import VEHICLE_HEIGHT, Boxes, CameraRenderer
+from .render.cameras import VEHICLE_HEIGHT, VIEW_DISTANCE, Boxes, CameraRenderer
 from .render.ground import GroundCanvas
 from .render.topdown import camera_mosaic, compose, topdown_panel
 from .scenarios import Scenario, get_scenario
 from . import signals
+from .detections import TRACK_MODES, observed_state, visible_vehicles
 from .signals import SignalConfig, SignalTracker
 from .vehicle_types import CATEGORIES, MIXES, VehicleTypes
 from .types import HISTORY_STEPS, MAP_POINTS, STEP_SECONDS, MapClass, VectorMap
@@ -43,6 +44,14 @@ _RESERVED_HIGHWAY_KEYS = ("observation", "policy_frequency", "simulation_frequen
 _ACTIONS = {"discrete": None, "continuous": {"type": "ContinuousAction"}}
 EGO_DRIVERS = ("agent", "autopilot")
 _INT_MAX = np.iinfo(np.int64).max
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
 def _vehicle_class_constants() -> dict[type, dict[str, object]]:
@@ -84,6 +93,7 @@ class EnvConfig:
     gt_map: bool = True  # the privileged ground-truth vector map in the observation
     max_agents: int = 32
     max_map_elements: int = 128
+    max_world_vehicles: int = 256  # info["world_state"] is padded to this many rows (vector envs stack it)
     agent_radius: float = 50.0  # m: vehicles farther from the ego are not in the history
     x_range: tuple[float, float] = (-15.0, 15.0)  # perception range, ego frame
     y_range: tuple[float, float] = (-30.0, 30.0)
@@ -101,6 +111,13 @@ class EnvConfig:
     brake_threshold: float = SignalConfig.brake_threshold
     # "cars": highway-env's 5 x 2 m for all; "mixed": cars, vans, trucks, buses (bevenv.vehicle_types).
     vehicle_mix: str = "cars"
+    view_distance: float = VIEW_DISTANCE  # m: the cameras' far distance (haze from half of it)
+    # "gt": histories of every vehicle; "visible": only steps where a vehicle shows at least
+    # visible_pixels pixels in some camera, with detection noise (bevenv.detections).
+    tracks: str = "gt"
+    visible_pixels: int = 10
+    detection_sigma: float = 0.0  # m, per axis
+    detection_heading_sigma: float = 0.0  # rad
     highway_config: dict = field(default_factory=dict)  # passed through to highway-env
 
     @classmethod
@@ -114,19 +131,37 @@ class EnvConfig:
         return cfg
 
     def validate(self) -> None:
+        """Every option's type and range, each error naming the option and what it accepts."""
         if self.ego not in EGO_DRIVERS:
             raise ValueError(f"ego must be one of {list(EGO_DRIVERS)}, got {self.ego!r}")
         if self.action not in _ACTIONS:
             raise ValueError(f"action must be one of {list(_ACTIONS)}, got {self.action!r}")
-        for name in ("max_agents", "max_map_elements", "substeps"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        for name in ("depth", "gt_map"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        for name in ("max_agents", "max_map_elements", "max_world_vehicles", "substeps"):
+            if not _is_int(getattr(self, name)) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        if not _is_number(self.agent_radius) or not 0 < self.agent_radius < np.inf:
+            raise ValueError(f"agent_radius must be a positive number of metres, got {self.agent_radius!r}")
+        size = self.image_size
+        if not (isinstance(size, (tuple, list)) and len(size) == 2 and all(_is_int(v) and v > 0 for v in size)):
+            raise ValueError(f"image_size must be (width, height), two positive integers, got {size!r}")
         for name in ("x_range", "y_range"):
-            lo, hi = getattr(self, name)
-            if not lo < 0 < hi:
-                raise ValueError(f"{name} must be (low, high) with low < 0 < high, got {(lo, hi)}")
+            value = getattr(self, name)
+            if not (isinstance(value, (tuple, list)) and len(value) == 2 and all(_is_number(v) for v in value)
+                    and value[0] < 0 < value[1] and np.isfinite(value).all()):
+                raise ValueError(f"{name} must be (low, high) metres with low < 0 < high, got {value!r}")
         self.signal_config().validate()
+        if not _is_number(self.view_distance) or not 0 < self.view_distance < np.inf:
+            raise ValueError(f"view_distance must be a positive number of metres, got {self.view_distance!r}")
+        if self.tracks not in TRACK_MODES:
+            raise ValueError(f"tracks must be one of {list(TRACK_MODES)}, got {self.tracks!r}")
+        if not _is_int(self.visible_pixels) or self.visible_pixels < 1:
+            raise ValueError(f"visible_pixels must be a positive integer, got {self.visible_pixels!r}")
+        for name in ("detection_sigma", "detection_heading_sigma"):
+            if not _is_number(getattr(self, name)) or not 0 <= getattr(self, name) < np.inf:
+                raise ValueError(f"{name} must be a finite number >= 0, got {getattr(self, name)!r}")
         if self.vehicle_mix not in MIXES:
             raise ValueError(f"vehicle_mix must be one of {list(MIXES)}, got {self.vehicle_mix!r}")
         if not isinstance(self.highway_config, dict):
@@ -165,12 +200,13 @@ class BevEnv(gym.Env):
         self._sim = self._make_simulator()
         self.action_space = self._sim.action_space
         self.observation_space = self._observation_space()
-        self._renderer = CameraRenderer(self.rig, depth=self.config.depth)
+        self._renderer = CameraRenderer(self.rig, depth=self.config.depth, view_distance=self.config.view_distance)
         self._intrinsics = self._renderer.intrinsics
         self._cam_to_ego = self._renderer.cam_to_ego
         self._tracks = TrackIds()
         self._signals = SignalTracker(self.config.signal_config(), STEP_SECONDS)
         self._types = VehicleTypes(self.config.vehicle_mix)
+        self._episode_seed = 0  # drawn at every reset: driver styles, categories, detection noise
         self._history = History(HISTORY_STEPS)
         self._geometry: RoadGeometry | None = None
         self._canvas: GroundCanvas | None = None
@@ -252,9 +288,9 @@ class BevEnv(gym.Env):
         self._step = 0
         self._tracks.reset(self._sim.vehicle)
         # Driver styles come from the episode's seed, so they repeat in every process.
-        episode_seed = int(self.np_random.integers(2**31))
-        self._signals.reset(episode_seed)
-        self._types.reset(episode_seed)
+        self._episode_seed = int(self.np_random.integers(2**31))
+        self._signals.reset(self._episode_seed)
+        self._types.reset(self._episode_seed)
         self._history.reset()
         timings = {"sim": (time.perf_counter() - start) * 1e3}
         obs, info = self._observe(timings)
@@ -309,30 +345,38 @@ class BevEnv(gym.Env):
         network = self._sim.road.network
         state = snapshot(self._step, ego, self._sim.road.vehicles, self._tracks,
                          lambda vehicles, ids: self._vehicle_extras(vehicles, ids, network))
-        self._history.append(state)
-        agents = self._history.agent_history(self._history.select_agents(c.max_agents, c.agent_radius))
         t1 = time.perf_counter()
+        # Rendered first: with tracks="visible" the histories keep only what the cameras show.
+        self._canvas.update(state.xy[0])
+        images, depth, *counts = self._renderer.render(self._canvas, state.xy[0], state.heading[0], self._boxes(state),
+                                                       count_pixels=c.tracks == "visible")
+        cameras = {"images": images, "intrinsics": self._intrinsics.copy(), "cam_to_ego": self._cam_to_ego.copy()}
+        if depth is not None:
+            cameras["depth"] = depth
+        t2 = time.perf_counter()
+        if counts:
+            visible = visible_vehicles(counts[0], state.num_vehicles, c.visible_pixels)
+            rng = np.random.default_rng([self._episode_seed, self._step])
+            self._history.append(observed_state(state, visible, c.detection_sigma, c.detection_heading_sigma, rng))
+        else:
+            self._history.append(state)
+        agents = self._history.agent_history(self._history.select_agents(c.max_agents, c.agent_radius))
         rows = state.index_of(agents.track_ids)
         obs = {
             "agents": {**_pad_agents(agents, c.max_agents), "category": _pad(state.category[rows], c.max_agents)},
             "ego_pose": state.ego_pose,
             "timestamp": np.array(self._step * STEP_SECONDS, np.float64),
         }
+        t3 = time.perf_counter()
         if c.gt_map:
             vmap = self._geometry.vector_map(state.xy[0], state.heading[0], c.x_range, c.y_range)
             obs["map"] = self._pad_map(vmap)
-        t2 = time.perf_counter()
-        self._canvas.update(state.xy[0])
-        images, depth = self._renderer.render(self._canvas, state.xy[0], state.heading[0], self._boxes(state))
-        cameras = {"images": images, "intrinsics": self._intrinsics.copy(), "cam_to_ego": self._cam_to_ego.copy()}
-        if depth is not None:
-            cameras["depth"] = depth
         obs["cameras"] = cameras
-        t3 = time.perf_counter()
-        timings.update(history=(t1 - t0) * 1e3, map=(t2 - t1) * 1e3, render=(t3 - t2) * 1e3)
+        t4 = time.perf_counter()
+        timings.update(history=(t1 - t0 + t3 - t2) * 1e3, map=(t4 - t3) * 1e3, render=(t2 - t1) * 1e3)
         self._last_obs = obs
         self.last_timings = timings
-        info = {"step": self._step, "timestamp": self._step * STEP_SECONDS, "world_state": state.as_dict()}
+        info = {"step": self._step, "timestamp": self._step * STEP_SECONDS, "world_state": state.as_dict(pad_to=c.max_world_vehicles)}
         return obs, info
 
     def _vehicle_extras(self, vehicles: list, ids: np.ndarray, network) -> dict[str, np.ndarray]:

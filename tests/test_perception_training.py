@@ -134,12 +134,12 @@ def test_perception_keeps_memory_and_drops_it_on_reset(tmp_path):
 
 
 def test_wrapper_runs_perception_every_step(tmp_path):
-    p = MapPerception(_checkpoint(tmp_path, "maptrv2"), score_threshold=0.0)
+    p = MapPerception(_checkpoint(tmp_path, "maptrv2-cl"), score_threshold=0.0)
     env = ForecastingWrapper(gym.make("bevenv/Highway-v0", ego="autopilot"), "lane_following", perception=p, map_source="perception")
     obs, info = env.reset(seed=1)
     for _ in range(2):
         obs, _, _, _, info = env.step(1)
-        assert info["timings"]["encode"] > 0 and info["timings"]["decode"] > 0
+        assert env.last_timings["encode"] > 0 and env.last_timings["decode"] > 0
         assert p.last_timings["backbone"] > 0 and p.last_timings["pv2bev"] > 0
     env.close()
 

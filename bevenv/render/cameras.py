@@ -26,6 +26,7 @@ from .ground import GroundCanvas
 from .lamps import LAMP_FACE, draw_lamps, lamp_centres, lamp_colours
 
 VEHICLE_HEIGHT = 1.5  # m: highway-env vehicles have no height
+VIEW_DISTANCE = 60.0  # m: the default far distance of ground and vehicles alike
 # Corner order: bottom (front-left, rear-left, rear-right, front-right), then top.
 _FACES = ((0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7), (4, 5, 6, 7))
 _FACE_INDEX = np.array(_FACES)
@@ -112,10 +113,15 @@ class _CameraModel:
 
 
 class CameraRenderer:
-    def __init__(self, rig: CameraRig, depth: bool = False, max_distance: float = 60.0, fog: tuple[float, float] = (30.0, 55.0)):
+    """``view_distance``: how far the cameras see. Ground and vehicles fade into the same haze
+    from half of it and are gone at it (vehicles beyond it are not drawn)."""
+
+    def __init__(self, rig: CameraRig, depth: bool = False, view_distance: float = VIEW_DISTANCE):
         self.rig = rig
         self.depth = depth
-        self.max_distance = max_distance
+        self.max_distance = view_distance
+        fog = (0.5 * view_distance, view_distance)
+        self._fog = fog
         self.intrinsics = rig.intrinsics()
         self.cam_to_ego = rig.cam_to_ego()
         self._cams = [_CameraModel(K, E, rig.image_size, fog) for K, E in zip(self.intrinsics, self.cam_to_ego)]
@@ -124,12 +130,14 @@ class CameraRenderer:
         self._K = np.stack([c.K for c in self._cams])
 
     def render(
-        self, canvas: GroundCanvas, ego_xy: np.ndarray, ego_heading: float, boxes: Boxes
+        self, canvas: GroundCanvas, ego_xy: np.ndarray, ego_heading: float, boxes: Boxes, count_pixels: bool = False
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        """(K, H, W, 3) uint8 images and, if enabled, (K, H, W) float32 z-depth."""
+        """(K, H, W, 3) uint8 images and, if enabled, (K, H, W) float32 z-depth. With
+        ``count_pixels``, also the pixels of each box left visible in each camera, (K, V)."""
         w, h = self.rig.image_size
         images = np.empty((len(self._cams), h, w, 3), np.uint8)
         depth = np.empty((len(self._cams), h, w), np.float32) if self.depth else None
+        owners = np.zeros((len(self._cams), h, w), np.uint16) if count_pixels else None
         canvas_to_ego = frames.world_to_ego_matrix(ego_xy, ego_heading) @ np.linalg.inv(canvas.world_to_pixel())
         visible_boxes = self._visible_boxes(boxes)
         for k, cam in enumerate(self._cams):
@@ -147,8 +155,11 @@ class CameraRenderer:
             if depth is not None:
                 depth[k] = cam.ground_depth
             for view in visible_boxes[k]:
-                self._draw_box(cam, img, None if depth is None else depth[k], view)
-        return images, depth
+                self._draw_box(cam, img, None if depth is None else depth[k], view, None if owners is None else owners[k])
+        if owners is None:
+            return images, depth
+        counts = np.stack([np.bincount(o.ravel(), minlength=len(boxes.xy) + 1)[1:] for o in owners])
+        return images, depth, counts
 
     def _visible_boxes(self, boxes: Boxes) -> list[list[_BoxView]]:
         """Per camera, far to near, the boxes in view; all the per-box geometry that does not
@@ -172,9 +183,11 @@ class CameraRenderer:
         visible = (z.max(axis=2) > NEAR_PLANE) & (distance < self.max_distance) & in_view
         fixed = np.rint(px * 8).astype(np.int32)
         lamp_pts, lamp_shown, lamp_colour = self._lamps(boxes, front)
+        haze = np.clip((distance - self._fog[0]) / (self._fog[1] - self._fog[0]), 0.0, 1.0)[..., None]  # (K, V, 1)
+        hazed = (1.0 - haze) * colors[None] + haze * np.array(palette.SKY_HORIZON, np.float64)
         for k, v in zip(*np.nonzero(visible)):
             shown = lamp_shown[k, v]
-            out[k].append((distance[k, v], _BoxView(cam_pts[k, v], None if straddles[k, v] else fixed[k, v], front[k, v], colors[v],
+            out[k].append((distance[k, v], _BoxView(cam_pts[k, v], None if straddles[k, v] else fixed[k, v], front[k, v], hazed[k, v], int(v),
                                                     lamp_pts[k, v][shown], lamp_colour[v][shown])))
         return [[view for _, view in sorted(views, key=lambda d: -d[0])] for views in out]
 
@@ -190,7 +203,8 @@ class CameraRenderer:
         shown = drawn[None] & front[:, :, LAMP_FACE] & (pts[..., 2] > NEAR_PLANE)
         return pts, shown, colour
 
-    def _draw_box(self, cam: _CameraModel, img: np.ndarray, depth: np.ndarray | None, view: _BoxView) -> None:
+    def _draw_box(self, cam: _CameraModel, img: np.ndarray, depth: np.ndarray | None, view: _BoxView,
+                  owners: np.ndarray | None = None) -> None:
         faces = np.flatnonzero(view.front)
         if view.fixed_corners is not None:  # wholly in front of the camera: no clipping
             polygons = list(view.fixed_corners[_FACE_INDEX[faces]])
@@ -208,6 +222,9 @@ class CameraRenderer:
         cv2.polylines(img, polygons, True, (view.color * _EDGE_SHADE).tolist(), 1, cv2.LINE_AA, 3)
         if len(view.lamps):
             draw_lamps(img, cam.K, view.lamps, view.lamp_colours)
+        if owners is not None:  # which box each pixel shows, nearer boxes drawn over farther ones
+            for polygon in polygons:  # one call each: several at once would fill by parity
+                cv2.fillPoly(owners, [polygon], view.index + 1, cv2.LINE_8, 3)
         if depth is not None:
             for i, polygon in zip(faces, polygons):
                 _paint_plane_depth(depth, cam.rays, view.corners[_FACE_INDEX[i]], polygon / 8.0, (img.shape[1], img.shape[0]))
@@ -219,6 +236,7 @@ class _BoxView:
     fixed_corners: np.ndarray | None  # (8, 2) cv2 fixed-point pixels; None when clipped
     front: np.ndarray  # (5,) bool: faces turned towards the camera
     color: np.ndarray  # (3,) float
+    index: int  # the box's row in Boxes
     lamps: np.ndarray  # (n, 3) camera-frame centres of the lamps to draw
     lamp_colours: np.ndarray  # (n, 3) float
 

@@ -16,7 +16,8 @@ from .. import polyline
 from ..gt_map import RoadGeometry
 from . import palette
 
-MARKING_WIDTH = 0.3  # m: wide enough not to alias away at 25 m in the back camera
+MARKING_WIDTH = 0.15  # m: a real line is 0.10-0.15 m; drawn anti-aliased, so thin lines fade, not vanish
+GROUND_TEXEL = 0.075  # m per ground-texture pixel: a marking is exactly two texels wide
 DASH_LENGTH, DASH_PERIOD = 3.0, 6.0  # m: dashed dividers
 ZEBRA_BAR, ZEBRA_PERIOD = 0.5, 1.0  # m: crossing stripes across the road
 _SHIFT = 3  # cv2 fixed-point bits for sub-pixel drawing
@@ -61,7 +62,7 @@ class GroundCanvas:
     def __init__(
         self,
         geometry: RoadGeometry,
-        resolution: float = 0.1,
+        resolution: float = GROUND_TEXEL,
         half_size: float = 70.0,
         refresh_distance: float = 20.0,
     ):

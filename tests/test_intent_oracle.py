@@ -1,0 +1,51 @@
+"""intent_oracle: lane following's signalled branch first, from the true indicators."""
+
+import numpy as np
+import pytest
+
+from bevenv.env import BevEnv
+from bevenv.predictor import make_predictor
+from bevenv.signals import LEFT, NONE, RIGHT
+from bevenv.types import FUTURE_STEPS, Forecast
+from bevenv.world import WorldState
+from bevenv.wrappers import ForecastingModule
+from bevenv.agents.predictors.intent_oracle import PROMOTED_PROBABILITY, leftward_shift, promote_signalled
+
+
+def _three_branches() -> Forecast:
+    """One target at the origin heading +y (ego frame): modes ending straight ahead (0, 30),
+    on the right (5, 28) and on the left (-5, 28), lane following's order straight first."""
+    t = np.linspace(0, 1, FUTURE_STEPS)[:, None]
+    ends = np.array([[0.0, 30.0], [5.0, 28.0], [-5.0, 28.0], [0.0, 20.0], [0.0, 25.0], [0.5, 30.0]])
+    traj = (t[None] * ends[:, None])[None]
+    return Forecast(np.array([7]), traj, np.array([[0.5, 0.2, 0.1, 0.1, 0.05, 0.05]]))
+
+
+def test_left_of_the_heading_line_is_positive():
+    f = _three_branches()
+    np.testing.assert_allclose(leftward_shift(f.trajectories, np.zeros((1, 2)), np.array([np.pi / 2]))[0, :3], [0.0, -5.0, 5.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("signal, first", [(LEFT, [-5.0, 28.0]), (RIGHT, [5.0, 28.0])])
+def test_the_signalled_branch_comes_first(signal, first):
+    f = promote_signalled(_three_branches(), np.array([signal]), np.zeros((1, 2)), np.array([np.pi / 2]))
+    np.testing.assert_allclose(f.trajectories[0, 0, -1], first)
+    assert f.probabilities[0, 0] == PROMOTED_PROBABILITY and abs(f.probabilities.sum() - 1) < 1e-9
+    np.testing.assert_allclose(f.trajectories[0, 1, -1], [0.0, 30.0])  # the rest keep their order
+
+
+def test_no_signal_leaves_lane_following_alone():
+    before = _three_branches()
+    after = promote_signalled(before, np.array([NONE]), np.zeros((1, 2)), np.array([np.pi / 2]))
+    np.testing.assert_array_equal(after.trajectories, before.trajectories)
+    np.testing.assert_array_equal(after.probabilities, before.probabilities)
+
+
+def test_the_module_needs_the_world_state_for_it():
+    env = BevEnv("Roundabout", cameras=["CAM_FRONT"], image_size=(32, 32), ego="autopilot")
+    module = ForecastingModule.for_env(env, {"oracle": make_predictor("intent_oracle")})
+    obs, info = env.reset(seed=0)
+    with pytest.raises(ValueError, match="requires the privileged signals"):
+        module(obs)
+    out = module(obs, WorldState.from_dict(info["world_state"]))
+    assert out.forecasts["oracle"].trajectories.shape[1:] == (6, FUTURE_STEPS, 2)
