@@ -28,7 +28,7 @@ from .gt_map import RoadGeometry
 from .observation import agent_history, vector_map
 from .render import palette
 from .render.cameras import VEHICLE_HEIGHT, VIEW_DISTANCE, Boxes, CameraRenderer
-from .render.ground import GroundCanvas
+from .render.ground import MARKING_WIDTH, GroundCanvas
 from .render.topdown import camera_mosaic, compose, topdown_panel
 from .scenarios import Scenario, get_scenario
 from . import signals
@@ -112,6 +112,7 @@ class EnvConfig:
     # "cars": highway-env's 5 x 2 m for all; "mixed": cars, vans, trucks, buses (bevenv.vehicle_types).
     vehicle_mix: str = "cars"
     view_distance: float = VIEW_DISTANCE  # m: the cameras' far distance (haze from half of it)
+    marking_width: float = MARKING_WIDTH  # m of painted lines (real ones: 0.10-0.15)
     # "gt": histories of every vehicle; "visible": only steps where a vehicle shows at least
     # visible_pixels pixels in some camera, with detection noise (bevenv.detections).
     tracks: str = "gt"
@@ -153,8 +154,9 @@ class EnvConfig:
                     and value[0] < 0 < value[1] and np.isfinite(value).all()):
                 raise ValueError(f"{name} must be (low, high) metres with low < 0 < high, got {value!r}")
         self.signal_config().validate()
-        if not _is_number(self.view_distance) or not 0 < self.view_distance < np.inf:
-            raise ValueError(f"view_distance must be a positive number of metres, got {self.view_distance!r}")
+        for name in ("view_distance", "marking_width"):
+            if not _is_number(getattr(self, name)) or not 0 < getattr(self, name) < np.inf:
+                raise ValueError(f"{name} must be a positive number of metres, got {getattr(self, name)!r}")
         if self.tracks not in TRACK_MODES:
             raise ValueError(f"tracks must be one of {list(TRACK_MODES)}, got {self.tracks!r}")
         if not _is_int(self.visible_pixels) or self.visible_pixels < 1:
@@ -282,7 +284,7 @@ class BevEnv(gym.Env):
         # Generated networks (Town) place their own crossings; stock ones use the scenario's.
         crossings = getattr(self._sim, "crossing_sites", self.scenario.crossings)
         self._geometry = RoadGeometry.from_network(self._sim.road.network, tuple(crossings))
-        self._canvas = GroundCanvas(self._geometry)
+        self._canvas = GroundCanvas(self._geometry, marking_width=self.config.marking_width)
         if self.config.ego == "autopilot":
             _hand_ego_to_autopilot(self._sim)
         self._step = 0

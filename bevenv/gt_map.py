@@ -150,6 +150,8 @@ class RoadGeometry:
         ]
         if not lanes:
             raise ValueError("the road network has no lanes")
+        network_lanes = lanes  # the geometry's ``lanes``: highway-env's own, by their keys
+        lanes = lanes + _open_end_continuations(lanes, spacing)
         all_sides = np.concatenate([s for lane in lanes for s in lane.sides])
         raster = _Raster(all_sides.min(0) - 10.0, all_sides.max(0) + 10.0, resolution)
 
@@ -167,7 +169,7 @@ class RoadGeometry:
             + [(MapClass.CENTERLINE, lane.center) for lane in lanes]
             + [(MapClass.PED_CROSSING, c) for c in crossings]
         )
-        return cls(lanes, markings, elements, crossings, raster, drivable)
+        return cls(network_lanes, markings, elements, crossings, raster, drivable)
 
     # ------------------------------------------------------------------ queries
     def is_drivable(self, xy: np.ndarray) -> np.ndarray:
@@ -251,6 +253,32 @@ def resample_or_empty(points: np.ndarray, owner: np.ndarray, num: int) -> np.nda
 
 
 # ---------------------------------------------------------------------- helpers
+OPEN_END_LENGTH = 80.0  # m: how far a road that leaves the map goes on, past the cameras' view
+
+
+def _open_end_continuations(lanes: list[LaneSample], spacing: float) -> list[LaneSample]:
+    """Straight continuations of the lanes where a road leaves the network: before every
+    lane that nothing leads into and after every lane that leads nowhere, OPEN_END_LENGTH
+    metres at the lane's end width, heading and paint. Roads do not stop at a map's edge;
+    without these the back cameras see the asphalt end a few metres behind a start."""
+    into = {lane.key[1] for lane in lanes}
+    out_of = {lane.key[0] for lane in lanes}
+    s = np.linspace(0.0, OPEN_END_LENGTH, max(2, int(np.ceil(OPEN_END_LENGTH / spacing)) + 1))
+    extra = []
+    for lane in lanes:
+        a, b, i = lane.key
+        for backwards, node, k in ((True, a, 0), (False, b, -1)):
+            if (backwards and a in into) or (not backwards and b in out_of):
+                continue
+            left, right = lane.sides[0][k], lane.sides[1][k]
+            across = right - left
+            forward = np.array([across[1], -across[0]]) / max(np.linalg.norm(across), 1e-9)  # across turned back: +lateral is right
+            d = (-s[::-1] if backwards else s)[:, None] * forward
+            key = (f"{node}~", a, i) if backwards else (b, f"{node}~", i)
+            extra.append(LaneSample(key, lane.center[k] + d, (left + d, right + d), lane.line_types))
+    return extra
+
+
 def _lane_polygons(lanes: list[LaneSample], inset: float) -> list[np.ndarray]:
     """Each lane's surface in chunks, its sides moved ``inset`` towards the centre.
 

@@ -128,3 +128,15 @@ def test_roundabout_traffic_keeps_its_corners_on_the_road():
                     worst = max(worst, 1.0)
             env.step(1)
     assert worst <= 0.3, worst
+
+
+def test_roads_go_on_past_the_map_edge_behind_a_town_start():
+    # The ego starts 3-10 m into a dead-end road that enters the map; the road surface (and
+    # its paint) must go on behind it beyond the back camera's view, not end 5 m behind.
+    env = BevEnv("Town", cameras=["CAM_BACK"], image_size=(32, 32))
+    for seed in (0, 1, 2):
+        env.reset(seed=seed, options={"map_seed": seed})
+        s = env.world_state
+        back = -np.array([np.cos(s.heading[0]), np.sin(s.heading[0])])
+        behind = s.xy[0] + np.arange(5.0, 61.0, 5.0)[:, None] * back
+        assert env.geometry.is_drivable(behind).all(), seed

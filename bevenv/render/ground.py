@@ -16,8 +16,10 @@ from .. import polyline
 from ..gt_map import RoadGeometry
 from . import palette
 
-MARKING_WIDTH = 0.15  # m: a real line is 0.10-0.15 m; drawn anti-aliased, so thin lines fade, not vanish
-GROUND_TEXEL = 0.075  # m per ground-texture pixel: a marking is exactly two texels wide
+# m: wider than real lines (0.10-0.15 m) so that they survive the 160 x 96 back camera (a
+# 0.15 m edge line 20 m behind and 14 m aside fades into the asphalt at 480 x 270 already);
+# the env's marking_width option sets it.
+MARKING_WIDTH = 0.3
 DASH_LENGTH, DASH_PERIOD = 3.0, 6.0  # m: dashed dividers
 ZEBRA_BAR, ZEBRA_PERIOD = 0.5, 1.0  # m: crossing stripes across the road
 _SHIFT = 3  # cv2 fixed-point bits for sub-pixel drawing
@@ -62,11 +64,14 @@ class GroundCanvas:
     def __init__(
         self,
         geometry: RoadGeometry,
-        resolution: float = GROUND_TEXEL,
+        resolution: float = 0.1,
         half_size: float = 70.0,
         refresh_distance: float = 20.0,
+        marking_width: float = MARKING_WIDTH,
     ):
-        self.resolution = resolution
+        # A marking narrower than two texels at the default resolution gets finer texels.
+        self.resolution = min(resolution, marking_width / 2) if marking_width < 2 * resolution else resolution
+        self.marking_width = marking_width
         self.half_size = half_size
         self.refresh_distance = refresh_distance
         self._geometry = geometry
@@ -105,7 +110,7 @@ class GroundCanvas:
         cv2.copyTo(self._asphalt, self._geometry.drivable_window(lo, img.shape[:2], self.resolution), img)
         to_px = lambda shapes: [np.rint((s - lo) / self.resolution * (1 << _SHIFT)).astype(np.int32) for s in shapes]
         cv2.fillPoly(img, to_px(self._zebra.within(lo, hi)), palette.PAINT, cv2.LINE_AA, _SHIFT)
-        thickness = max(1, int(round(MARKING_WIDTH / self.resolution)))
+        thickness = max(1, int(round(self.marking_width / self.resolution)))
         lines = self._solid.within(lo, hi) + self._dashed.within(lo, hi)
         cv2.polylines(img, to_px(lines), False, palette.PAINT, thickness, cv2.LINE_AA, _SHIFT)
 
