@@ -17,7 +17,9 @@ def test_shared_line_is_deduplicated(two_lane_road):
         # The divider sits at world y = 2, i.e. ego x = 0 (ego at y = 2 heading +x), full range.
         np.testing.assert_allclose(divider[:, 0], 0.0, atol=1e-6)
         np.testing.assert_allclose(sorted(divider[[0, -1], 1]), [-30.0, 30.0], atol=1e-6)
-        assert len(geo.markings) == 3
+        # Painted once each: three lines along the road (the roads' open ends go on beyond
+        # x = 0 and 100 as separate pieces).
+        assert sum(m.points[:, 0].min() < 99 and m.points[:, 0].max() > 1 for m in geo.markings) == 3
 
 
 def test_boundaries_follow_the_road_edge(two_lane_road):
