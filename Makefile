@@ -28,7 +28,13 @@ run: setup
 	$(BEVENV) eval --closed-loop --scenarios Roundabout,Intersection --predictors $(STACK),constant_velocity \
 		--perception $(PERCEPTION) --seed $(TEST_SEED) --latency none,300 --episodes 2 --steps 100 --workers 2 --out runs/main/closed_loop
 
-test: setup
+# The tests run with the Ray extra too, so the Ray backend's tests run rather than skip
+# (22 s more on a fresh venv, measured; the core install stays without Ray).
+$(VENV)/.ray: $(VENV)/.installed
+	$(PY) -m pip install --quiet -e ".[test,ray]"
+	touch $@
+
+test: setup $(VENV)/.ray
 	$(PY) -m pytest
 
 MAP_MODELS := maptr maptrv2 maptrv2-cl streammapnet
@@ -39,9 +45,15 @@ data/pred_test/manifest.json: | setup
 data/pred_train/manifest.json: | setup
 	$(BEVENV) generate --scenarios Roundabout,Intersection,Town --episodes 30 --split train --steps 100 --stride 1 --out data/pred_train
 
+# Every timing is a ratio measured side by side in one run, one torch thread per model:
+# encoder per stage (reference vs fast), the simulator (raw highway-env vs bevenv, 20/50/100
+# vehicles), the default stack's closed-loop step and eval throughput (1 vs 4 envs), the
+# runtime claim (decode vs direct path, fast encoder).
 bench: setup data/pred_test/manifest.json
-	$(BEVENV) bench --steps 200
-	$(BEVENV) bench-stack --map-checkpoints checkpoints/maptr.pt,checkpoints/maptrv2.pt,checkpoints/maptrv2-cl.pt,checkpoints/streammapnet.pt
+	OMP_NUM_THREADS=1 $(BEVENV) bench-map --checkpoints checkpoints/maptr.pt,checkpoints/maptrv2.pt,checkpoints/maptrv2-cl.pt,checkpoints/streammapnet.pt --threads 1
+	OMP_NUM_THREADS=1 $(BEVENV) bench --steps 200 --vehicles 20,50,100
+	OMP_NUM_THREADS=1 $(BEVENV) bench-loop --perception $(PERCEPTION) --predictor $(STACK)
+	OMP_NUM_THREADS=1 $(BEVENV) bench-stack --map-checkpoints checkpoints/maptr.pt,checkpoints/maptrv2.pt,checkpoints/maptrv2-cl.pt,checkpoints/streammapnet.pt
 
 # The paper's table: every map model's features, then every run (about 1.5 h on 2 cores).
 table: setup data/pred_test/manifest.json data/pred_train/manifest.json

@@ -26,6 +26,17 @@ def seed_list(text: str) -> list[int]:
     return [seed(item) for item in comma_list(text)]
 
 
+def count_list(text: str) -> list[int]:
+    """Comma-separated positive integers (worker counts, say)."""
+    try:
+        values = [int(item) for item in comma_list(text)]
+    except ValueError:
+        values = []
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {text!r}")
+    return values
+
+
 def image_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))

@@ -6,7 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from .argtypes import comma_list, image_size, seed, seed_list
+from .argtypes import comma_list, count_list, image_size, seed, seed_list
+from .eval.backend import TasksFailed, add_backend_arguments
 from .scenarios import SCENARIOS
 
 
@@ -17,10 +18,11 @@ def _scenario_list(text: str) -> list[str]:
 
 
 def _cmd_bench(args) -> int:
-    from .eval.bench_sim import format_sim_bench, run_sim_bench
+    from .eval.bench_sim import format_sim_bench, format_traffic_bench, run_sim_bench, run_traffic_bench
 
-    rows = run_sim_bench(args.scenarios, steps=args.steps, seed=args.seed)
-    print(format_sim_bench(rows))
+    print(format_sim_bench(run_sim_bench(args.scenarios, steps=args.steps, seed=args.seed)))
+    if args.vehicles:
+        print(format_traffic_bench(run_traffic_bench(args.vehicles, steps=args.steps, seed=args.seed)))
     return 0
 
 
@@ -44,7 +46,8 @@ def _cmd_eval(args) -> int:
     result = evaluate(
         args.scenarios, args.predictors, episodes=args.episodes, seed=args.seed, steps=args.steps,
         workers=args.workers, out=args.out, progress=not args.quiet, env_kwargs={"ego": args.ego},
-        perception=args.perception, map_source=args.map_source, overwrite=args.overwrite,
+        perception=args.perception, map_source=args.map_source, overwrite=args.overwrite, backend=args.backend,
+        ray_address=args.ray_address, batch_envs=args.batch_envs,
     )
     print(format_table(result.summary))
     print(f"results in {result.out_dir}/: results.jsonl, summary.json, summary.csv")
@@ -74,6 +77,32 @@ def _cmd_bench_stack(args) -> int:
     return 0
 
 
+def _cmd_bench_backend(args) -> int:
+    from .eval.backend import ray_available
+    from .eval.bench_backend import format_backend_bench, run_backend_bench
+
+    if not ray_available():
+        raise ValueError("bench-backend compares with Ray: pip install 'bevenv[ray]'")
+    bench = run_backend_bench(args.scenarios, args.predictors, episodes=args.episodes, steps=args.steps,
+                              workers=args.workers, repeats=args.repeats, seed=args.seed)
+    print(format_backend_bench(bench, args.workers))
+    return 0
+
+
+def _cmd_bench_loop(args) -> int:
+    from .atomic import check_writable, write_json_atomic
+    from .eval.bench_loop import format_step_bench, format_throughput_bench, run_step_bench, run_throughput_bench
+
+    check_writable(args.out)
+    step = run_step_bench(args.perception, args.predictor, episodes=args.episodes, steps=args.steps, seed=args.seed)
+    print(format_step_bench(step))
+    throughput = run_throughput_bench(args.perception, episodes=args.eval_episodes, steps=args.steps,
+                                      batch_envs=args.batch_envs, seed=args.seed)
+    print(format_throughput_bench(throughput))
+    write_json_atomic(args.out, {"step": step, "throughput": throughput})
+    return 0
+
+
 def _cmd_paper_table(args) -> int:
     from .eval.prediction_table import TablePlan, build, command_line, format_table, run_reference, write_markdown
 
@@ -81,7 +110,8 @@ def _cmd_paper_table(args) -> int:
                      seeds=args.seeds, headline=tuple(args.headline), steps=args.steps, max_minutes=args.max_minutes,
                      out=args.out, threads=args.threads)
     reference = run_reference(plan, progress=not args.quiet)
-    results = build(plan, progress=not args.quiet, train=not args.report)
+    results = build(plan, progress=not args.quiet, train=not args.report, workers=args.workers, backend=args.backend,
+                    ray_address=args.ray_address)
     print(format_table(results, reference, "all"))
     if args.doc:
         print(f"table written to {write_markdown(results, reference, plan, args.doc, command_line())}")
@@ -96,7 +126,8 @@ def _cmd_generate(args) -> int:
         max_steps=args.steps, frame_stride=args.stride,
         env_options={"image_size": list(args.image_size), "depth": args.depth, "ego": args.ego},
     )
-    manifest = generate(args.out, spec, workers=args.workers, progress=not args.quiet)
+    manifest = generate(args.out, spec, workers=args.workers, progress=not args.quiet, backend=args.backend,
+                        ray_address=args.ray_address)
     print(f"{len(manifest['shards'])} episodes in {args.out}/ (manifest.json lists them)")
     return 0
 
@@ -126,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="ms per step: raw highway-env vs bevenv at two image sizes")
     bench.add_argument("--scenarios", type=_scenario_list, default=None, help=f"comma-separated, default all: {all_scenarios}")
     bench.add_argument("--steps", type=int, default=200)
+    bench.add_argument("--vehicles", type=lambda s: [int(v) for v in s.split(",") if v], default=[],
+                       help="also Highway with these vehicle counts against raw highway-env, e.g. 20,50,100")
     bench.add_argument("--seed", type=seed, default=0)
     bench.set_defaults(func=_cmd_bench)
 
@@ -159,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--workers", type=int, default=1)
     gen.add_argument("--out", required=True)
     gen.add_argument("--quiet", action="store_true")
+    add_backend_arguments(gen)
     gen.set_defaults(func=_cmd_generate)
 
     ev = sub.add_parser("eval", help="open-loop forecasting metrics over rollouts; resumes an interrupted run")
@@ -167,7 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=5, help="per scenario; episode i uses seed + i")
     ev.add_argument("--seed", type=seed, default=0)
     ev.add_argument("--steps", type=int, default=200, help="step limit per episode")
-    ev.add_argument("--workers", type=int, default=1, help="processes running whole episodes")
+    ev.add_argument("--workers", type=int, default=1, help="processes running whole episodes (with --backend ray: the local Ray's CPUs)")
+    ev.add_argument("--batch-envs", type=int, default=1,
+                    help="open loop with --perception: run this many episodes side by side, the map model batched across them")
     ev.add_argument("--out", default="runs/eval", help="results.jsonl, summary.json, summary.csv go here")
     ev.add_argument("--ego", choices=["autopilot", "agent"], default="autopilot",
                     help="who drives the ego: highway-env's IDM/MOBIL (default) or the IDLE meta-action")
@@ -178,6 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .eval.closed_loop import add_closed_loop_arguments
 
     add_closed_loop_arguments(ev)
+    add_backend_arguments(ev)
     ev.set_defaults(func=_cmd_eval)
 
     from .eval.video import add_video_arguments
@@ -201,6 +238,27 @@ def build_parser() -> argparse.ArgumentParser:
     stack.add_argument("--quiet", action="store_true")
     stack.set_defaults(func=_cmd_bench_stack)
 
+    bb = sub.add_parser("bench-backend", help="episodes/min of the local and the Ray backend at 1 and 2 workers, side by side")
+    bb.add_argument("--scenarios", type=comma_list, default=["Roundabout"])
+    bb.add_argument("--predictors", type=comma_list, default=["constant_velocity"])
+    bb.add_argument("--episodes", type=int, default=8, help="per scenario and run")
+    bb.add_argument("--steps", type=int, default=100)
+    bb.add_argument("--workers", type=count_list, default=[1, 2], help="comma-separated worker counts")
+    bb.add_argument("--repeats", type=int, default=3, help="runs of every configuration (medians reported)")
+    bb.add_argument("--seed", type=seed, default=0)
+    bb.set_defaults(func=_cmd_bench_backend)
+
+    loop = sub.add_parser("bench-loop", help="the default stack's closed-loop step (reference vs fast encoder) and eval throughput (1 vs N envs)")
+    loop.add_argument("--perception", default="checkpoints/streammapnet.pt")
+    loop.add_argument("--predictor", default="hivt")
+    loop.add_argument("--episodes", type=int, default=4, help="closed-loop episodes per encoder")
+    loop.add_argument("--steps", type=int, default=60)
+    loop.add_argument("--eval-episodes", type=int, default=8, help="open-loop episodes per throughput run")
+    loop.add_argument("--batch-envs", type=int, default=4)
+    loop.add_argument("--seed", type=seed, default=2_000_000, help="held-out (test-split) episode seeds")
+    loop.add_argument("--out", default="runs/bench_loop.json")
+    loop.set_defaults(func=_cmd_bench_loop)
+
     table = sub.add_parser("paper-table", help="the paper's table: train and score every map model x map setup (resumable)")
     table.add_argument("--train", default="data/pred_train", help="prediction training split (with features/<config>/)")
     table.add_argument("--test", default="data/pred_test", help="held-out split (with features/<config>/)")
@@ -216,6 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
     table.add_argument("--doc", default="docs/prediction_table.md", help="write the markdown table here")
     table.add_argument("--report", action="store_true", help="train nothing: the table of the runs finished so far")
     table.add_argument("--quiet", action="store_true")
+    table.add_argument("--workers", type=int, default=1, help="training runs at once (each of --threads threads)")
+    add_backend_arguments(table)
     table.set_defaults(func=_cmd_paper_table)
 
     video = sub.add_parser("video", help="an mp4 of one closed-loop episode: cameras, forecasts and the chosen plan")
@@ -246,6 +306,9 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"bevenv: error: {describe(err)}", file=sys.stderr)
         return 2
+    except TasksFailed as err:  # the rest of the run was recorded
+        print(f"bevenv: {err}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ from gymnasium import spaces
 from . import frames
 from .camera import NUSCENES_CAMERAS, CameraRig, DEFAULT_IMAGE_SIZE
 from .gt_map import RoadGeometry
+from .neighbours import install as install_neighbour_index
 from .observation import agent_history, vector_map
 from .render import palette
 from .render.cameras import VEHICLE_HEIGHT, VIEW_DISTANCE, Boxes, CameraRenderer
@@ -35,13 +36,15 @@ from . import signals
 from .detections import TRACK_MODES, observed_state, visible_vehicles
 from .signals import SignalConfig, SignalTracker
 from .vehicle_types import CATEGORIES, MIXES, VehicleTypes
+from .trajectory_action import check_trajectory_action, hand_ego_to_tracker, trajectory_space
 from .types import HISTORY_STEPS, MAP_POINTS, STEP_SECONDS, MapClass, VectorMap
 from .world import History, TrackIds, WorldState, snapshot
 
 POLICY_FREQUENCY = 10  # Hz: bevenv always steps at 10 Hz
 # highway-env options that bevenv owns; everything else in highway_config passes through.
 _RESERVED_HIGHWAY_KEYS = ("observation", "policy_frequency", "simulation_frequency")
-_ACTIONS = {"discrete": None, "continuous": {"type": "ContinuousAction"}}
+# "trajectory": the scenario's own ego, driven by bevenv's tracker (bevenv.trajectory_action).
+_ACTIONS = {"discrete": None, "continuous": {"type": "ContinuousAction"}, "trajectory": None}
 EGO_DRIVERS = ("agent", "autopilot")
 _INT_MAX = np.iinfo(np.int64).max
 
@@ -97,7 +100,7 @@ class EnvConfig:
     agent_radius: float = 50.0  # m: vehicles farther from the ego are not in the history
     x_range: tuple[float, float] = (-15.0, 15.0)  # perception range, ego frame
     y_range: tuple[float, float] = (-30.0, 30.0)
-    action: str = "discrete"  # highway-env's DiscreteMetaAction, or "continuous"
+    action: str = "discrete"  # highway-env's DiscreteMetaAction, "continuous", or "trajectory" (tracked plans)
     # "agent": the actions passed to step() drive the ego. "autopilot": highway-env's IDM/MOBIL
     # driver takes the ego along its route and actions are ignored (open-loop evaluation
     # and datasets, where the ego should drive like the traffic around it).
@@ -119,6 +122,9 @@ class EnvConfig:
     visible_pixels: int = 10
     detection_sigma: float = 0.0  # m, per axis
     detection_heading_sigma: float = 0.0  # rad
+    # bevenv.neighbours: highway-env's neighbour search and collision checks vectorised, the
+    # same traffic (tested); False runs highway-env's own loops
+    neighbour_index: bool = True
     highway_config: dict = field(default_factory=dict)  # passed through to highway-env
 
     @classmethod
@@ -200,7 +206,8 @@ class BevEnv(gym.Env):
         self.config = EnvConfig.from_kwargs(**kwargs)
         self.rig = self.config.rig()
         self._sim = self._make_simulator()
-        self.action_space = self._sim.action_space
+        self.action_space = trajectory_space() if self.config.action == "trajectory" else self._sim.action_space
+        self._driver = None  # the tracker of action="trajectory"
         self.observation_space = self._observation_space()
         self._renderer = CameraRenderer(self.rig, depth=self.config.depth, view_distance=self.config.view_distance)
         self._intrinsics = self._renderer.intrinsics
@@ -281,12 +288,16 @@ class BevEnv(gym.Env):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self._sim.reset(seed=seed, options=options)
+        if self.config.neighbour_index:
+            install_neighbour_index(self._sim.road)
         # Generated networks (Town) place their own crossings; stock ones use the scenario's.
         crossings = getattr(self._sim, "crossing_sites", self.scenario.crossings)
         self._geometry = RoadGeometry.from_network(self._sim.road.network, tuple(crossings))
         self._canvas = GroundCanvas(self._geometry, marking_width=self.config.marking_width)
         if self.config.ego == "autopilot":
             _hand_ego_to_autopilot(self._sim)
+        elif self.config.action == "trajectory":
+            self._driver = hand_ego_to_tracker(self._sim)
         self._step = 0
         self._tracks.reset(self._sim.vehicle)
         # Driver styles come from the episode's seed, so they repeat in every process.
@@ -301,9 +312,14 @@ class BevEnv(gym.Env):
     def step(self, action):
         if self._geometry is None:
             raise RuntimeError("call reset() before step()")
-        if not self.action_space.contains(action if not isinstance(action, list) else np.asarray(action, np.float32)):
+        if self.config.action == "trajectory":
+            trajectory = check_trajectory_action(action, self.action_space)
+        elif not self.action_space.contains(action if not isinstance(action, list) else np.asarray(action, np.float32)):
             raise ValueError(f"action {action!r} is not in the action space {self.action_space}")
         start = time.perf_counter()
+        if self._driver is not None:  # the tracker sets the ego's command; highway-env gets none
+            self._driver.execute(trajectory)
+            action = None
         _, reward, terminated, truncated, sim_info = self._sim.step(action)
         self._step += 1
         timings = {"sim": (time.perf_counter() - start) * 1e3}

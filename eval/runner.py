@@ -15,7 +15,6 @@ what is missing. One run at a time may write a folder (:class:`~bevenv.eval.outp
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import sys
 import warnings
@@ -24,7 +23,6 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
-from tqdm import tqdm
 
 from ..atomic import write_text_atomic
 from ..env import BevEnv, idle_action
@@ -32,6 +30,7 @@ from ..predictor import Predictor, make_predictor
 from ..scenarios import get_scenario
 from ..world import WorldState
 from ..wrappers import MAP_INPUTS, ForecastingModule, check_map_classes
+from .backend import Backend, Job, Progress, Resources, as_backend, local_file
 from .forecasting import PROTOCOLS, OpenLoopScorer, sample_means
 from .output import OutputLock
 from .provenance import component_fingerprint, file_sha256, producer, refuse_or_drop_stale
@@ -64,10 +63,12 @@ class EvalResult:
 
 
 # ---------------------------------------------------------------------- one episode
-def run_episode(task: EpisodeTask, predictors: Mapping[str, Predictor]) -> list[dict]:
-    """Roll one episode out, forecast with every predictor each step, score, make records."""
+def run_episode(task: EpisodeTask, predictors: Mapping[str, Predictor], perception=None) -> list[dict]:
+    """Roll one episode out, forecast with every predictor each step, score, make records.
+    ``perception``: a Perception object to use instead of loading ``task.perception``."""
     env = BevEnv(task.scenario, **task.env_kwargs)
-    module = ForecastingModule.for_env(env, predictors, load_perception(task.perception), task.map_source)
+    perception = load_perception(task.perception) if perception is None else perception
+    module = ForecastingModule.for_env(env, predictors, perception, task.map_source)
     scorer = OpenLoopScorer()
     action = idle_action(env.action_space)
     timings: dict[str, dict[str, list[float]]] = {name: {} for name in predictors}
@@ -146,11 +147,12 @@ def load_perception(perception):
     """A Perception from a checkpoint path (cached per process, one torch thread) or as given."""
     if perception is None or not isinstance(perception, (str, Path)):
         return perception
-    key = f"{perception}@{file_sha256(perception)}"  # a file replaced under the same name is loaded again
+    path = local_file(perception)  # on a Ray worker: its shipped copy
+    key = f"{path}@{file_sha256(path)}"  # a file replaced under the same name is loaded again
     if key not in _PERCEPTION_CACHE:
         from ..agents.perception.runtime import MapPerception
 
-        _PERCEPTION_CACHE[key] = MapPerception(str(perception), threads=1)
+        _PERCEPTION_CACHE[key] = MapPerception(path, threads=1)
     return _PERCEPTION_CACHE[key]
 
 
@@ -274,26 +276,21 @@ def plan_tasks(scenarios: Sequence[str], predictors: Sequence[str], episodes: in
     return tasks
 
 
-_WORKER_PREDICTORS: dict[str, Predictor] = {}
+EPISODE_RESOURCES = Resources(cpus=1, memory_mb=1024)  # measured: 0.47 GB peak RSS, 0.57 GB with a map model
 
 
-def _init_worker(predictors: dict[str, Predictor]) -> None:
-    _WORKER_PREDICTORS.update(predictors)
+def describe_episode(task) -> str:
+    """How a failed episode is reported: scenario, episode, seed."""
+    return f"{task.scenario} episode {task.episode} (seed {task.seed})"
 
 
-def _run_in_worker(task: EpisodeTask) -> list[dict]:
-    return run_episode(task, {name: _WORKER_PREDICTORS[name] for name in task.predictors})
+def checkpoint_files(perception) -> tuple[str, ...]:
+    """The checkpoint a run ships to its workers (none for an in-memory Perception)."""
+    return (str(perception),) if isinstance(perception, (str, Path)) else ()
 
 
-def _run_tasks(tasks: list[EpisodeTask], predictors: dict[str, Predictor], workers: int):
-    """Yield each task's records as it finishes: in-process, or over spawned workers."""
-    if workers == 1 or len(tasks) <= 1:
-        for task in tasks:
-            yield run_episode(task, {name: predictors[name] for name in task.predictors})
-        return
-    context = multiprocessing.get_context("spawn")
-    with context.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(predictors,)) as pool:
-        yield from pool.imap_unordered(_run_in_worker, tasks)
+def _episode_in_worker(task: EpisodeTask, shared: Mapping) -> list[dict]:
+    return run_episode(task, {name: shared["predictors"][name] for name in task.predictors})
 
 
 def evaluate(
@@ -310,6 +307,9 @@ def evaluate(
     map_source: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    backend: str | Backend = "local",
+    ray_address: str | None = None,
+    batch_envs: int = 1,
 ) -> EvalResult:
     """Run (or resume) an open-loop evaluation; write results.jsonl, summary.json and summary.csv.
 
@@ -320,10 +320,19 @@ def evaluate(
     ("perception", the default with one, or "gt") is the map they see, and records name
     them ``<name>@<perception>``. ``results.jsonl`` keeps every episode ever run into
     ``out``; the summary files cover this call's scenarios, predictors and seeds only.
-    ``overwrite`` replaces records of another producer under the same name.
+    ``overwrite`` replaces records of another producer under the same name. ``backend``
+    ("local" or "ray", :mod:`bevenv.eval.backend`) runs the episodes; records are written
+    here only. ``batch_envs`` > 1 (with ``perception``, on the local backend) runs that many
+    episodes side by side in one process, the map model batched across them (instead of
+    ``workers``).
     """
     map_source = resolve_map_source(perception, map_source)
-    scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers, seed=seed)
+    scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers, seed=seed, batch_envs=batch_envs)
+    if batch_envs > 1 and (perception is None or workers > 1 or backend != "local"):
+        raise ValueError(f"batch_envs={batch_envs} batches the perception model across episodes of one local process: "
+                         f"it needs a perception checkpoint, workers=1 and the local backend "
+                         f"(got perception={perception!r}, workers={workers}, backend={backend!r})")
+    executor = as_backend(backend, workers, ray_address)  # a bad choice is refused before any work
     specs = resolve_predictors(predictors)
     module = check_stack(specs, perception, map_source)  # every file read and checked before any work
     resolved = {stack_label(name, perception, map_source): p for name, p in specs.items()}
@@ -338,17 +347,29 @@ def evaluate(
         tasks = [replace(task, perception=None if perception is None else str(perception), map_source=map_source)
                  for task in plan_tasks(scenarios, list(resolved), episodes, seed, steps, env_kwargs, done)]
         report_reuse(path, len(scenarios) * episodes * len(resolved) - sum(len(t.predictors) for t in tasks))
-        with tqdm(total=len(tasks), desc="eval", unit="episode", disable=not progress) as bar:
-            for new in _run_tasks(tasks, resolved, workers):
+        job = Job(_episode_in_worker, {"predictors": resolved}, checkpoint_files(perception), EPISODE_RESOURCES,
+                  describe_episode)
+        bar = Progress(len(tasks), "eval", enabled=progress)
+        with executor:
+            outcomes = batched_outcomes(tasks, resolved, batch_envs) if batch_envs > 1 else executor.run(job, tasks)
+            for _, new in bar.results(outcomes):
                 new = [{**r, "producer": producers[r["predictor"]]} for r in new]
                 append_records(path, new)
                 records += new
-                bar.update()
+        bar.close()
         seeds = range(seed, seed + episodes)
         ours = [r for r in records if r["scenario"] in scenarios and r["predictor"] in resolved and r["seed"] in seeds]
         summary = summarize(ours)
         write_summary(summary, out_dir)
+    bar.raise_failures()
     return EvalResult(ours, summary, out_dir)
+
+
+def batched_outcomes(tasks: list[EpisodeTask], predictors: dict[str, Predictor], batch_envs: int):
+    """(task, records) pairs of episodes run ``batch_envs`` at a time (:mod:`bevenv.eval.batched`)."""
+    from .batched import run_tasks_batched
+
+    return ((None, records) for records in run_tasks_batched(tasks, predictors, batch_envs))
 
 
 def report_reuse(path: Path, episodes: int) -> None:

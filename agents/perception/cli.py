@@ -15,6 +15,7 @@ from pathlib import Path
 from bevenv.argtypes import comma_list
 from bevenv.argtypes import seed as seed_arg
 from bevenv.atomic import check_writable, write_json_atomic
+from bevenv.eval.backend import add_backend_arguments
 
 from .config import CONFIG_NAMES
 
@@ -83,7 +84,7 @@ def _cmd_eval(args) -> int:
     model, cfg, ckpt = model_from_checkpoint(args.checkpoint)
     frames = MapFrames(args.data, progress=not args.quiet)
     metrics = evaluate_map(model, cfg, frames, score_threshold=args.score_threshold, max_frames=args.max_frames,
-                           progress=not args.quiet)
+                           progress=not args.quiet, ap_variants=_ap_variants(args.ap_variant))
     print(f"{cfg.name}: {args.checkpoint} (step {ckpt.get('step', '?')}, {ckpt.get('train_seconds', 0) / 60:.1f} training minutes)")
     print(format_metrics(metrics, cfg.classes))
     if args.out:
@@ -94,14 +95,21 @@ def _cmd_eval(args) -> int:
     return 0
 
 
+def _ap_variants(choice: str) -> tuple[str, ...]:
+    """``--ap-variant``'s value as the AP variants to keep: one, or all for ``both``."""
+    from bevenv.eval.metrics.map_ap import AP_VARIANTS
+
+    return AP_VARIANTS if choice == "both" else (choice,)
+
+
 def _cmd_bench(args) -> int:
-    from .bench import format_bench, run_bench
+    from .bench import format_ablation, format_bench, run_bench
 
     if args.out:
         check_writable(args.out)
     rows = run_bench(args.configs, paper=args.paper, warmup=args.warmup, iters=args.iters, threads=args.threads,
-                     checkpoints=args.checkpoints)
-    print(format_bench(rows))
+                     checkpoints=args.checkpoints, ablation=args.ablation)
+    print(format_ablation(rows) if args.ablation else format_bench(rows))
     if args.out:
         write_json_atomic(args.out, rows)
     return 0
@@ -116,7 +124,8 @@ def _cmd_features(args) -> int:
         out = Path(data) / "features" / Path(args.checkpoint).stem if args.out is None else Path(args.out)
         spec = FeatureSpec(checkpoint=str(args.checkpoint), sample_stride=args.sample_stride,
                            score_threshold=args.score_threshold, max_elements=args.max_elements)
-        path = cache_features(data, out, spec, threads=args.threads, progress=not args.quiet)
+        path = cache_features(data, out, spec, threads=args.threads, progress=not args.quiet, workers=args.workers,
+                              backend=args.backend, ray_address=args.ray_address)
         print(f"features: {path}")
     return 0
 
@@ -132,6 +141,8 @@ def _cmd_figure(args) -> int:
 
 def add_commands(sub) -> None:
     """Register train-map, eval-map, bench-map, cache-features and bev-figure on an argparse sub-parser set."""
+    from bevenv.eval.metrics.map_ap import AP_VARIANTS
+
     names = ",".join(CONFIG_NAMES)
     tr = sub.add_parser("train-map", help="train a map-BEV model (MapTR / MapTRv2 / StreamMapNet style) on a generated dataset")
     tr.add_argument("--config", choices=CONFIG_NAMES, required=True)
@@ -170,6 +181,10 @@ def add_commands(sub) -> None:
     ev.add_argument("--score-threshold", type=float, default=0.0)
     ev.add_argument("--threads", type=int, default=2)
     ev.add_argument("--out", default=None, help="write the metrics as JSON here")
+    ev.add_argument("--ap-variant", choices=(*AP_VARIANTS, "both"), default=AP_VARIANTS[0],
+                    help="maptr: MapTR's headline AP (only pairs whose 2 m-radius buffers intersect are "
+                         "scored; classes without GT count 0), the default; all-pairs: every pair scored, "
+                         "classes without GT left out; both: the two from one forward pass")
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(func=_cmd_eval)
 
@@ -180,6 +195,7 @@ def add_commands(sub) -> None:
     be.add_argument("--warmup", type=int, default=5)
     be.add_argument("--iters", type=int, default=20)
     be.add_argument("--threads", type=int, default=2)
+    be.add_argument("--ablation", action="store_true", help="instead: the encoder after each cumulative step of the fast path")
     be.add_argument("--out", default=None, help="write the rows as JSON here")
     be.set_defaults(func=_cmd_bench)
 
@@ -190,8 +206,10 @@ def add_commands(sub) -> None:
     fe.add_argument("--sample-stride", type=int, default=2, help="keep every n-th frame with full history and future")
     fe.add_argument("--score-threshold", type=float, default=0.3)
     fe.add_argument("--max-elements", type=int, default=40)
-    fe.add_argument("--threads", type=int, default=1)
+    fe.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    fe.add_argument("--workers", type=int, default=1, help="processes, each running whole episodes")
     fe.add_argument("--quiet", action="store_true")
+    add_backend_arguments(fe)
     fe.set_defaults(func=_cmd_features)
 
     fi = sub.add_parser("bev-figure", help="the paper's BEV picture: PCA of the BEV features, GT map drawn over")

@@ -21,15 +21,16 @@ behind them and the full 3 s future ahead (``sample_steps``).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
-from bevenv.dataset import MANIFEST, FrameDataset, write_atomic
 from bevenv.atomic import write_json_atomic
-from bevenv.integrity import BadFileError, Shard, read_json
+from bevenv.dataset import MANIFEST, FrameDataset, write_shard
+from bevenv.eval.backend import Backend, Job, Progress, Resources, as_backend, local_file
+from bevenv.eval.provenance import file_sha256
+from bevenv.integrity import BadFileError, Shard, npz_bytes, read_json
 from bevenv.types import FUTURE_STEPS, HISTORY_STEPS, CameraFrame
 
 from .runtime import MapPerception
@@ -147,12 +148,36 @@ def _check_or_write_manifest(out_dir: Path, identity: dict) -> dict:
     return manifest
 
 
+FEATURE_RESOURCES = Resources(cpus=1, memory_mb=2048)
+_PERCEPTIONS: dict[tuple, MapPerception] = {}  # per worker process
+
+
+def _perception(spec: FeatureSpec, threads: int) -> MapPerception:
+    """The map model, loaded once per process (on a Ray worker: from its shipped checkpoint)."""
+    path = local_file(spec.checkpoint)
+    key = (path, file_sha256(path), spec.score_threshold, spec.max_elements, threads)
+    if key not in _PERCEPTIONS:
+        _PERCEPTIONS.clear()
+        _PERCEPTIONS[key] = MapPerception(path, score_threshold=spec.score_threshold, threads=threads,
+                                          max_elements=spec.max_elements)
+    return _PERCEPTIONS[key]
+
+
+def _shard_in_worker(name: str, shared) -> bytes:
+    frames = FrameDataset(shared["data"], cache_shards=1, files=[name])
+    (_, rows), = frames.episodes()
+    return npz_bytes(episode_features(_perception(shared["spec"], shared["threads"]), frames, rows, shared["spec"]))
+
+
 def cache_features(data_root: str | Path, out_dir: str | Path, spec: FeatureSpec, threads: int = 1,
-                   progress: bool = True) -> Path:
-    """Write ``out_dir/<shard>.npz`` for every shard of ``data_root``; skip the ones done."""
+                   progress: bool = True, workers: int = 1, backend: str | Backend = "local",
+                   ray_address: str | None = None) -> Path:
+    """Write ``out_dir/<shard>.npz`` for every shard of ``data_root``; skip the ones done.
+    One task per shard on ``backend`` (each worker reads the dataset at ``data_root``, so on
+    a cluster that path must be on a shared filesystem); shards are written here only."""
+    executor = as_backend(backend, workers, ray_address)  # a bad choice is refused before any work
     frames = FrameDataset(data_root, cache_shards=1)
-    perception = MapPerception(spec.checkpoint, score_threshold=spec.score_threshold, threads=threads,
-                               max_elements=spec.max_elements)
+    perception = _perception(spec, threads)
     out_dir = Path(out_dir)
     ckpt = perception.checkpoint
     manifest = _check_or_write_manifest(out_dir, {
@@ -163,15 +188,21 @@ def cache_features(data_root: str | Path, out_dir: str | Path, spec: FeatureSpec
     for stale in out_dir.glob("*.tmp"):  # a shard cut off mid-write
         stale.unlink()
     todo = []
-    for name, rows in frames.episodes():
+    for name, _ in frames.episodes():
         record = feature_shard(out_dir, manifest, name).verify_or_remove()
         if record is None:
             shards.pop(name, None)
-            todo.append((name, rows))
+            todo.append(name)
         else:
             shards[name] = record
     write_json_atomic(out_dir / MANIFEST, manifest)
-    for name, rows in tqdm(todo, desc=f"features {perception.name}", unit="episode", disable=not progress):
-        shards[name] = write_atomic(out_dir / name, episode_features(perception, frames, rows, spec))
-        write_json_atomic(out_dir / MANIFEST, manifest)
+    job = Job(_shard_in_worker, {"spec": spec, "data": str(Path(data_root).resolve()), "threads": threads},
+              (spec.checkpoint,), replace(FEATURE_RESOURCES, cpus=threads), describe=lambda name: f"shard {name}")
+    bar = Progress(len(todo), f"features {perception.name}", enabled=progress)
+    with executor:
+        for name, blob in bar.results(executor.run(job, todo)):
+            shards[name] = write_shard(out_dir / name, blob)
+            write_json_atomic(out_dir / MANIFEST, manifest)
+    bar.close()
+    bar.raise_failures()
     return out_dir
