@@ -28,10 +28,14 @@ from .gt_map import RoadGeometry
 from .neighbours import install as install_neighbour_index
 from .observation import agent_history, vector_map
 from .render import palette
-from .render.cameras import VEHICLE_HEIGHT, Boxes, CameraRenderer
-from .render.ground import GroundCanvas
+from .render.cameras import VEHICLE_HEIGHT, VIEW_DISTANCE, Boxes, CameraRenderer
+from .render.ground import MARKING_WIDTH, GroundCanvas
 from .render.topdown import camera_mosaic, compose, topdown_panel
 from .scenarios import Scenario, get_scenario
+from . import signals
+from .detections import TRACK_MODES, observed_state, visible_vehicles
+from .signals import SignalConfig, SignalTracker
+from .vehicle_types import CATEGORIES, MIXES, VehicleTypes
 from .trajectory_action import check_trajectory_action, hand_ego_to_tracker, trajectory_space
 from .types import HISTORY_STEPS, MAP_POINTS, STEP_SECONDS, MapClass, VectorMap
 from .world import History, TrackIds, WorldState, snapshot
@@ -102,6 +106,22 @@ class EnvConfig:
     # and datasets, where the ego should drive like the traffic around it).
     ego: str = "agent"
     substeps: int = 1  # simulation steps per 10 Hz step
+    # Turn indicators and brake lights (bevenv.signals); they change only the images and the
+    # world state's intent fields.
+    signal_lead_time: float = SignalConfig.signal_lead_time
+    signal_never_fraction: float = SignalConfig.signal_never_fraction
+    signal_late_fraction: float = SignalConfig.signal_late_fraction
+    brake_threshold: float = SignalConfig.brake_threshold
+    # "cars": highway-env's 5 x 2 m for all; "mixed": cars, vans, trucks, buses (bevenv.vehicle_types).
+    vehicle_mix: str = "cars"
+    view_distance: float = VIEW_DISTANCE  # m: the cameras' far distance (haze from half of it)
+    marking_width: float = MARKING_WIDTH  # m of painted lines (real ones: 0.10-0.15)
+    # "gt": histories of every vehicle; "visible": only steps where a vehicle shows at least
+    # visible_pixels pixels in some camera, with detection noise (bevenv.detections).
+    tracks: str = "gt"
+    visible_pixels: int = 10
+    detection_sigma: float = 0.0  # m, per axis
+    detection_heading_sigma: float = 0.0  # rad
     # bevenv.neighbours: highway-env's neighbour search and collision checks vectorised, the
     # same traffic (tested); False runs highway-env's own loops
     neighbour_index: bool = True
@@ -139,11 +159,28 @@ class EnvConfig:
             if not (isinstance(value, (tuple, list)) and len(value) == 2 and all(_is_number(v) for v in value)
                     and value[0] < 0 < value[1] and np.isfinite(value).all()):
                 raise ValueError(f"{name} must be (low, high) metres with low < 0 < high, got {value!r}")
+        self.signal_config().validate()
+        for name in ("view_distance", "marking_width"):
+            if not _is_number(getattr(self, name)) or not 0 < getattr(self, name) < np.inf:
+                raise ValueError(f"{name} must be a positive number of metres, got {getattr(self, name)!r}")
+        if self.tracks not in TRACK_MODES:
+            raise ValueError(f"tracks must be one of {list(TRACK_MODES)}, got {self.tracks!r}")
+        if not _is_int(self.visible_pixels) or self.visible_pixels < 1:
+            raise ValueError(f"visible_pixels must be a positive integer, got {self.visible_pixels!r}")
+        for name in ("detection_sigma", "detection_heading_sigma"):
+            if not _is_number(getattr(self, name)) or not 0 <= getattr(self, name) < np.inf:
+                raise ValueError(f"{name} must be a finite number >= 0, got {getattr(self, name)!r}")
+        if self.vehicle_mix not in MIXES:
+            raise ValueError(f"vehicle_mix must be one of {list(MIXES)}, got {self.vehicle_mix!r}")
         if not isinstance(self.highway_config, dict):
             raise ValueError(f"highway_config must be a dict of highway-env options, got {type(self.highway_config).__name__}")
         reserved = [k for k in _RESERVED_HIGHWAY_KEYS if k in self.highway_config]
         if reserved:
             raise ValueError(f"highway_config may not set {reserved}: bevenv steps at 10 Hz with its own observation; use substeps")
+
+    def signal_config(self) -> SignalConfig:
+        return SignalConfig(signal_lead_time=self.signal_lead_time, signal_never_fraction=self.signal_never_fraction,
+                            signal_late_fraction=self.signal_late_fraction, brake_threshold=self.brake_threshold)
 
     def rig(self) -> CameraRig:
         if isinstance(self.cameras, CameraRig):
@@ -172,10 +209,13 @@ class BevEnv(gym.Env):
         self.action_space = trajectory_space() if self.config.action == "trajectory" else self._sim.action_space
         self._driver = None  # the tracker of action="trajectory"
         self.observation_space = self._observation_space()
-        self._renderer = CameraRenderer(self.rig, depth=self.config.depth)
+        self._renderer = CameraRenderer(self.rig, depth=self.config.depth, view_distance=self.config.view_distance)
         self._intrinsics = self._renderer.intrinsics
         self._cam_to_ego = self._renderer.cam_to_ego
         self._tracks = TrackIds()
+        self._signals = SignalTracker(self.config.signal_config(), STEP_SECONDS)
+        self._types = VehicleTypes(self.config.vehicle_mix)
+        self._episode_seed = 0  # drawn at every reset: driver styles, categories, detection noise
         self._history = History(HISTORY_STEPS)
         self._geometry: RoadGeometry | None = None
         self._canvas: GroundCanvas | None = None
@@ -225,6 +265,7 @@ class BevEnv(gym.Env):
                 "heading": box(np.pi, n, t),
                 "velocity": box(1e3, n, t, 2),
                 "size": spaces.Box(0.0, 100.0, (n, 2), np.float32),
+                "category": spaces.Box(0, len(CATEGORIES) - 1, (n,), np.int8),
                 "valid": spaces.Box(0, 1, (n, t), np.bool_),
             }),
             "ego_pose": spaces.Box(-1e7, 1e7, (3,), np.float64),
@@ -252,13 +293,17 @@ class BevEnv(gym.Env):
         # Generated networks (Town) place their own crossings; stock ones use the scenario's.
         crossings = getattr(self._sim, "crossing_sites", self.scenario.crossings)
         self._geometry = RoadGeometry.from_network(self._sim.road.network, tuple(crossings))
-        self._canvas = GroundCanvas(self._geometry)
+        self._canvas = GroundCanvas(self._geometry, marking_width=self.config.marking_width)
         if self.config.ego == "autopilot":
             _hand_ego_to_autopilot(self._sim)
         elif self.config.action == "trajectory":
             self._driver = hand_ego_to_tracker(self._sim)
         self._step = 0
         self._tracks.reset(self._sim.vehicle)
+        # Driver styles come from the episode's seed, so they repeat in every process.
+        self._episode_seed = int(self.np_random.integers(2**31))
+        self._signals.reset(self._episode_seed)
+        self._types.reset(self._episode_seed)
         self._history.reset()
         timings = {"sim": (time.perf_counter() - start) * 1e3}
         obs, info = self._observe(timings)
@@ -315,31 +360,47 @@ class BevEnv(gym.Env):
         c = self.config
         t0 = time.perf_counter()
         ego = self._sim.vehicle
-        state = snapshot(self._step, ego, self._sim.road.vehicles, self._tracks)
-        self._history.append(state)
-        agents = self._history.agent_history(self._history.select_agents(c.max_agents, c.agent_radius))
+        network = self._sim.road.network
+        state = snapshot(self._step, ego, self._sim.road.vehicles, self._tracks,
+                         lambda vehicles, ids: self._vehicle_extras(vehicles, ids, network))
         t1 = time.perf_counter()
-        obs = {
-            "agents": _pad_agents(agents, c.max_agents),
-            "ego_pose": state.ego_pose,
-            "timestamp": np.array(self._step * STEP_SECONDS, np.float64),
-        }
-        if c.gt_map:
-            vmap = self._geometry.vector_map(state.xy[0], state.heading[0], c.x_range, c.y_range)
-            obs["map"] = self._pad_map(vmap)
-        t2 = time.perf_counter()
+        # Rendered first: with tracks="visible" the histories keep only what the cameras show.
         self._canvas.update(state.xy[0])
-        images, depth = self._renderer.render(self._canvas, state.xy[0], state.heading[0], self._boxes(state))
+        images, depth, *counts = self._renderer.render(self._canvas, state.xy[0], state.heading[0], self._boxes(state),
+                                                       count_pixels=c.tracks == "visible")
         cameras = {"images": images, "intrinsics": self._intrinsics.copy(), "cam_to_ego": self._cam_to_ego.copy()}
         if depth is not None:
             cameras["depth"] = depth
-        obs["cameras"] = cameras
+        t2 = time.perf_counter()
+        if counts:
+            visible = visible_vehicles(counts[0], state.num_vehicles, c.visible_pixels)
+            rng = np.random.default_rng([self._episode_seed, self._step])
+            self._history.append(observed_state(state, visible, c.detection_sigma, c.detection_heading_sigma, rng))
+        else:
+            self._history.append(state)
+        agents = self._history.agent_history(self._history.select_agents(c.max_agents, c.agent_radius))
+        rows = state.index_of(agents.track_ids)
+        obs = {
+            "agents": {**_pad_agents(agents, c.max_agents), "category": _pad(state.category[rows], c.max_agents)},
+            "ego_pose": state.ego_pose,
+            "timestamp": np.array(self._step * STEP_SECONDS, np.float64),
+        }
         t3 = time.perf_counter()
-        timings.update(history=(t1 - t0) * 1e3, map=(t2 - t1) * 1e3, render=(t3 - t2) * 1e3)
+        if c.gt_map:
+            vmap = self._geometry.vector_map(state.xy[0], state.heading[0], c.x_range, c.y_range)
+            obs["map"] = self._pad_map(vmap)
+        obs["cameras"] = cameras
+        t4 = time.perf_counter()
+        timings.update(history=(t1 - t0 + t3 - t2) * 1e3, map=(t4 - t3) * 1e3, render=(t2 - t1) * 1e3)
         self._last_obs = obs
         self.last_timings = timings
         info = {"step": self._step, "timestamp": self._step * STEP_SECONDS, "world_state": state.as_dict(pad_to=c.max_world_vehicles)}
         return obs, info
+
+    def _vehicle_extras(self, vehicles: list, ids: np.ndarray, network) -> dict[str, np.ndarray]:
+        category, height = self._types.update(vehicles, ids)
+        cues = self._signals.update(self._step, vehicles, ids, network)
+        return {**{f.name: getattr(cues, f.name) for f in fields(cues)}, "category": category, "height": height}
 
     def _boxes(self, state: WorldState) -> Boxes:
         """Every vehicle but the ego (the cameras ride on it), plus static obstacles."""
@@ -354,8 +415,9 @@ class BevEnv(gym.Env):
             yaw=frames.world_to_ego_heading(heading, state.heading[0]),
             length=size[:, 0],
             width=size[:, 1],
-            height=np.full(len(xy), VEHICLE_HEIGHT),
+            height=np.concatenate([state.height[1:], np.full(len(objects), VEHICLE_HEIGHT)]),
             colors=np.array(colors, np.uint8).reshape(-1, 3),
+            lamps=np.concatenate([_lamp_states(state)[1:], np.zeros((len(objects), 3), bool)]),
         )
 
     def _pad_map(self, vmap: VectorMap) -> dict:
@@ -374,6 +436,12 @@ class BevEnv(gym.Env):
         ids = np.full(m, -1, np.int64)
         ids[:n] = vmap.instance_ids
         return {"points": points, "classes": classes, "instance_ids": ids, "mask": np.arange(m) < n}
+
+
+def _lamp_states(state: WorldState) -> np.ndarray:
+    """(V, 3) bool: left indicator, right indicator and brake lights lit, per vehicle."""
+    lit = state.indicator_lit
+    return np.stack([lit & (state.signal == signals.LEFT), lit & (state.signal == signals.RIGHT), state.braking], 1)
 
 
 def idle_action(space: gym.Space):
@@ -396,13 +464,15 @@ def _hand_ego_to_autopilot(sim) -> None:
     sim.action_type.controlled_vehicle = auto
 
 
-def _pad_agents(agents, n: int) -> dict:
-    k = agents.num_agents
-    def pad(a, fill=0):
-        out = np.full((n,) + a.shape[1:], fill, a.dtype)
-        out[:k] = a
-        return out
+def _pad(a: np.ndarray, n: int, fill=0) -> np.ndarray:
+    """``a`` (k, ...) padded with ``fill`` to n rows."""
+    out = np.full((n,) + a.shape[1:], fill, a.dtype)
+    out[: len(a)] = a
+    return out
 
+
+def _pad_agents(agents, n: int) -> dict:
+    pad = lambda a, fill=0: _pad(a, n, fill)
     return {
         "track_ids": pad(agents.track_ids, -1),
         "xy": pad(agents.xy),

@@ -10,12 +10,18 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, fields
-from typing import ClassVar
+from typing import Callable, ClassVar
 
 import numpy as np
 
 from . import frames
+from .vehicle_types import DEFAULT_HEIGHT
 from .types import HISTORY_STEPS, AgentHistory
+
+
+# Per-vehicle fields beyond highway-env's kinematics, and their values when not given.
+_EXTRA_FIELDS = {"signal": (np.int8, 0), "indicator_lit": (bool, False), "braking": (bool, False),
+                 "next_turn": (np.int8, 0), "category": (np.int8, 0), "height": (np.float64, DEFAULT_HEIGHT)}
 
 
 @dataclass(frozen=True)
@@ -34,6 +40,21 @@ class WorldState:
     velocity: np.ndarray  # (V, 2) float64
     size: np.ndarray  # (V, 2) length, width
     crashed: np.ndarray  # (V,) bool
+    # Intent cues (bevenv.signals has the codes: 0 none, 1 left, 2 right) and vehicle
+    # categories (bevenv.vehicle_types); defaults when not given, so that states built
+    # without them (tests, logs from older versions) still work.
+    signal: np.ndarray | None = None  # (V,) int8: the turn indicator switched on
+    indicator_lit: np.ndarray | None = None  # (V,) bool: its lamps lit this step (they blink)
+    braking: np.ndarray | None = None  # (V,) bool: brake lights on
+    next_turn: np.ndarray | None = None  # (V,) int8: the route's next turn, signalled or not
+    category: np.ndarray | None = None  # (V,) int8: car, van, truck, bus
+    height: np.ndarray | None = None  # (V,) m
+
+    def __post_init__(self):
+        n = len(self.track_ids)
+        for name, (dtype, value) in _EXTRA_FIELDS.items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.full(n, value, dtype))
 
     @property
     def num_vehicles(self) -> int:
@@ -60,10 +81,13 @@ class WorldState:
 
     @classmethod
     def from_dict(cls, data: dict) -> "WorldState":
-        """The state back from :meth:`as_dict` (padded or not)."""
+        """The state back from :meth:`as_dict` (padded or not); extra per-vehicle fields
+        missing from older records take their defaults."""
         n = int(data["count"]) if "count" in data else len(data["track_ids"])
         values = {}
         for f in fields(cls):
+            if f.name not in data and f.name in _EXTRA_FIELDS:
+                continue
             value = data[f.name]
             values[f.name] = value if f.name in cls.SCENE_FIELDS else value[:n]
         return cls(**values)
@@ -94,17 +118,23 @@ class TrackIds:
         return self._ids[vehicle]
 
 
-def snapshot(step: int, ego, vehicles, track_ids: TrackIds) -> WorldState:
+def snapshot(step: int, ego, vehicles, track_ids: TrackIds,
+             extras: Callable[[list, np.ndarray], dict[str, np.ndarray]] | None = None) -> WorldState:
+    """The vehicles as arrays, the ego first. ``extras`` gives per-vehicle fields beyond
+    the kinematics (intent cues, categories) and may resize vehicles, so it runs first."""
     others = [v for v in vehicles if v is not ego]
     ordered = [ego] + sorted(others, key=track_ids)
+    ids = np.array([track_ids(v) for v in ordered], np.int64)
+    more = extras(ordered, ids) if extras is not None else {}
     return WorldState(
         step=step,
-        track_ids=np.array([track_ids(v) for v in ordered], np.int64),
+        track_ids=ids,
         xy=np.array([v.position for v in ordered], np.float64).reshape(-1, 2),
         heading=np.array([v.heading for v in ordered], np.float64),
         velocity=np.array([v.velocity for v in ordered], np.float64).reshape(-1, 2),
         size=np.array([[v.LENGTH, v.WIDTH] for v in ordered], np.float64).reshape(-1, 2),
         crashed=np.array([bool(v.crashed) for v in ordered]),
+        **more,
     )
 
 
