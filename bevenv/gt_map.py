@@ -396,6 +396,18 @@ def _mouths(lanes: list[LaneSample], raster: _Raster, flares: np.ndarray) -> dic
 def _on_lane(points: np.ndarray, lane: LaneSample) -> np.ndarray:
     """(n,) whether points lie on the lane's surface: within half its width of its centre
     line, beside it (not beyond either end)."""
+    # Only points inside the centre line's box grown by the widest half width can pass:
+    # the exact test below is (points x segments), too big for a long highway lane.
+    half_width = 0.5 * np.linalg.norm(lane.sides[1] - lane.sides[0], axis=1)
+    reach = half_width.max(initial=0.0)
+    near = np.all((points >= lane.center.min(0) - reach) & (points <= lane.center.max(0) + reach), axis=1)
+    out = np.zeros(len(points), bool)
+    if near.any():
+        out[near] = _on_lane_exact(points[near], lane, half_width)
+    return out
+
+
+def _on_lane_exact(points: np.ndarray, lane: LaneSample, half_width: np.ndarray) -> np.ndarray:
     a, b = lane.center[:-1], lane.center[1:]
     d = b - a
     len2 = np.maximum((d * d).sum(-1), 1e-12)
@@ -405,7 +417,6 @@ def _on_lane(points: np.ndarray, lane: LaneSample) -> np.ndarray:
     dist = np.sqrt((closest * closest).sum(-1))
     seg = dist.argmin(axis=1)
     rows = np.arange(len(points))
-    half_width = 0.5 * np.linalg.norm(lane.sides[1] - lane.sides[0], axis=1)
     beside = ((u[rows, seg] >= 0.0) | (seg > 0)) & ((u[rows, seg] <= 1.0) | (seg < len(d) - 1))
     return beside & (dist[rows, seg] < half_width[seg])
 
