@@ -42,9 +42,14 @@ def file_sha256(path: str | Path) -> str:
     return _file_sha256(str(p), st.st_size, st.st_mtime_ns)
 
 
+@lru_cache(maxsize=1)
+def _distributions_by_package() -> dict[str, list[str]]:
+    return importlib.metadata.packages_distributions()  # scans every installed distribution: once
+
+
 def _distribution_of(module_name: str) -> str | None:
     top = module_name.split(".")[0]
-    names = importlib.metadata.packages_distributions().get(top, [])
+    names = _distributions_by_package().get(top, [])
     for name in names:
         if name != PACKAGE:
             return f"{name} {importlib.metadata.version(name)}"
