@@ -54,6 +54,7 @@ bench: setup data/pred_test/manifest.json
 	OMP_NUM_THREADS=1 $(BEVENV) bench --steps 200 --vehicles 20,50,100
 	OMP_NUM_THREADS=1 $(BEVENV) bench-loop --perception $(PERCEPTION) --predictor $(STACK)
 	OMP_NUM_THREADS=1 $(BEVENV) bench-stack --map-checkpoints checkpoints/maptr.pt,checkpoints/maptrv2.pt,checkpoints/maptrv2-cl.pt,checkpoints/streammapnet.pt
+	OMP_NUM_THREADS=1 $(BEVENV) bench-train --data data/pred_test
 
 # The paper's table: every map model's features, then every run (about 1.5 h on 2 cores).
 table: setup data/pred_test/manifest.json data/pred_train/manifest.json

@@ -41,12 +41,12 @@ def batch_indices(n: int, step: int, batch_size: int, seed: int, pool: np.ndarra
     """The items of step ``step``: consecutive slices of one permutation per epoch of
     ``pool`` (item indices, repeats allowed; default every item once)."""
     size = n if pool is None else len(pool)
-    out = []
-    for j in range(step * batch_size, (step + 1) * batch_size):
-        epoch, pos = divmod(j, size)
-        k = int(_epoch_perm(size, seed, epoch)[pos])
-        out.append(k if pool is None else int(pool[k]))
-    return out
+    epoch, pos = np.divmod(np.arange(step * batch_size, (step + 1) * batch_size), size)
+    out = np.empty(batch_size, np.int64)
+    for e in np.unique(epoch):  # one or two epochs per batch (more only when the batch outnumbers the items)
+        here = epoch == e
+        out[here] = _epoch_perm(size, seed, int(e))[pos[here]]
+    return (out if pool is None else np.asarray(pool)[out]).tolist()
 
 
 def stop_on_sigterm() -> dict:
@@ -120,18 +120,24 @@ class LoopState:
     train_seconds: float = 0.0  # time spent in steps, summed over every session of the run
     stopped_for_time: bool = False
     interrupted: bool = False  # stopped by SIGTERM
+    converged: bool = False  # stopped by ``after_step`` (e.g. validation patience)
 
 
 def train_loop(state: LoopState, *, steps: int, max_minutes: float | None, log_every: int, ckpt_every: int,
                one_step: Callable[[int], dict], log_row: Callable[[LoopState, dict, float], None],
-               save: Callable[[], None], desc: str, progress: bool) -> LoopState:
-    """Run ``one_step(step) -> logs`` (with a ``loss`` entry) until ``steps``, the time budget
-    or a SIGTERM; time each step, move the progress bar, call ``log_row`` every ``log_every``
-    steps and ``save`` every ``ckpt_every`` steps and at the end, whatever ends the loop."""
+               save: Callable[[], None], desc: str, progress: bool, items_per_step: int | None = None,
+               after_step: Callable[[LoopState, dict], bool] | None = None) -> LoopState:
+    """Run ``one_step(step) -> logs`` (with a ``loss`` entry) until ``steps``, the time budget,
+    a SIGTERM or ``after_step(state, logs)`` returning True (it may add entries to ``logs``,
+    and a step it adds ``val`` to is logged); time each step, move the progress bar (with
+    items/s when ``items_per_step`` is given), call ``log_row(state, logs, seconds per step
+    since the last row)`` every ``log_every`` steps, and ``save`` every ``ckpt_every`` steps
+    and at the end, whatever ends the loop."""
     sigterm = stop_on_sigterm()
     bar = tqdm(total=steps, initial=state.step, desc=desc, unit="step", disable=not progress)
+    window = [0, 0.0]  # steps and their seconds since the last log row
     try:
-        while state.step < steps and not sigterm["stop"]:
+        while state.step < steps and not sigterm["stop"] and not state.converged:
             if max_minutes is not None and state.train_seconds >= 60.0 * max_minutes:
                 state.stopped_for_time = True
                 break
@@ -140,10 +146,16 @@ def train_loop(state: LoopState, *, steps: int, max_minutes: float | None, log_e
             dt = time.perf_counter() - t0
             state.train_seconds += dt
             state.step += 1
+            window[0] += 1
+            window[1] += dt
+            if after_step is not None:
+                state.converged = after_step(state, logs)
             bar.update()
-            bar.set_postfix(loss=f"{logs['loss']:.3f}")
-            if state.step % log_every == 0 or state.step == steps:
-                log_row(state, logs, dt)
+            rate = {} if items_per_step is None else {"samples/s": f"{items_per_step * window[0] / window[1]:.0f}"}
+            bar.set_postfix(loss=f"{logs['loss']:.3f}", **rate, **({"val": f"{logs['val']:.3f}"} if "val" in logs else {}))
+            if state.step % log_every == 0 or state.step == steps or "val" in logs:
+                log_row(state, logs, window[1] / window[0])
+                window = [0, 0.0]
             if state.step % ckpt_every == 0:
                 save()
     finally:

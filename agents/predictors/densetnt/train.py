@@ -15,8 +15,8 @@ import torch
 from ...perception.checkpoint import build_model, read_checkpoint
 from ...training import start_run
 from ..hivt.data import Sample
-from ..hivt.scene import Scene, collate
-from ..hivt.train import PredictorTrainOptions, export, fit, run_summary
+from ..hivt.scene import Scene, StackedScenes
+from ..hivt.train import PredictorTrainOptions, data_fingerprint, export, fit, run_summary
 from .config import DenseTntConfig
 from .data import training_scene, training_targets
 from .losses import densetnt_loss
@@ -44,12 +44,14 @@ def train_densetnt(cfg: DenseTntConfig, samples: list[Sample], out_dir: str | Pa
         raise ValueError("no sample has an agent to train on (present now, in range, its end point observed)")
     run = start_run(out_dir, options.threads, options.seed)
     model = DenseTntModel(cfg)
-    scenes = [training_scene(s, cfg) for s in pool]
-    state = fit(model, cfg.to_dict(), lambda idx: batch_loss(model, collate([scenes[i] for i in idx])), len(scenes),
-                run, options, fmt=FORMAT, loss_parts=("goal", "offset", "traj"),
-                meta={"perception": perception, "command": command, "num_samples": len(pool)},
-                desc=f"train-predictor densetnt {cfg.setup}", progress=progress)
-    summary = run_summary(state, model, predictor="densetnt", setup=cfg.setup, perception=perception, num_samples=len(pool))
+    scenes = StackedScenes.of([training_scene(s, cfg) for s in pool])
+    state, val = fit(model, cfg.to_dict(), lambda idx: batch_loss(model, scenes.batch(idx)), len(scenes),
+                     run, options, fmt=FORMAT, loss_parts=("goal", "offset", "traj"),
+                     meta={"perception": perception, "command": command, "num_samples": len(pool),
+                           "data": data_fingerprint(pool, None)},
+                     desc=f"train-predictor densetnt {cfg.setup}", progress=progress)
+    summary = run_summary(state, model, options, len(pool), val, run[0], predictor="densetnt", setup=cfg.setup,
+                          perception=perception, num_samples=len(pool))
     (run[0] / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
 

@@ -7,6 +7,7 @@ gt-map      the privileged GT vector map (lane segments; an upper bound)
 baseline    the map model's decoded vector map
 unc         the decoded map plus each vertex's Laplace scale as lane features
 bev         no vector map: agent-BEV attention over ViT-style BEV patches
+none        nothing: the agents' histories alone (what the map is worth at all)
 ==========  ==================================================================
 
 The small default (embedding 64, one layer per stage) trains on a 2-core CPU; the paper's
@@ -22,9 +23,14 @@ from dataclasses import dataclass
 
 from ..dict_config import DictConfig
 
-SETUPS = ("gt-map", "baseline", "unc", "bev")
+SETUPS = ("gt-map", "baseline", "unc", "bev", "none")
 MAP_SETUPS = ("gt-map", "baseline", "unc")  # the ones that read a vector map
+FEATURE_SETUPS = ("baseline", "unc", "bev")  # the ones that read the map model's outputs (bevenv cache-features)
 NUM_MAP_CLASSES = 4  # bevenv.types.MapClass
+# The convergence rule (train-predictor --val-data; docs/prediction.md, "Training"): cosine over
+# MAX_EPOCHS, validation minFDE_6 once per epoch, stop after PATIENCE epochs without a new best.
+MAX_EPOCHS = 40
+PATIENCE = 5
 
 # Table 6 of the paper: (patch size in cells on its grid, MLP dim, depth, heads, head dim)
 PAPER_BEV_ATTENTION = {

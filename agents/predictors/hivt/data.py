@@ -25,7 +25,7 @@ from bevenv.predictor import PredictionInputs
 from bevenv.types import AgentHistory, VectorMap
 
 from ...perception.features import feature_shard, read_feature_manifest, sample_steps
-from .config import HivtConfig
+from .config import FEATURE_SETUPS, HivtConfig
 from .scene import scene_from_arrays
 
 AGENT_KEYS = ("track_ids", "xy", "heading", "velocity", "size", "valid")
@@ -80,11 +80,12 @@ def load_samples(data_root: str | Path, features: str | Path | None = None, setu
                  sample_stride: int = 2, max_episodes: int | None = None, progress: bool = False,
                  perception_range=DEFAULT_RANGE) -> list[Sample]:
     """Every sample of a dataset for one setup. ``features`` (a cache-features folder) is
-    needed for every setup but ``gt-map``; its sampled frames are used, so all setups (and
-    the training-free baselines) are scored on the same frames."""
+    needed for the setups that read the map model (``FEATURE_SETUPS``); when given, its
+    sampled frames are used, so all setups (and the training-free baselines) are scored on
+    the same frames. ``none`` reads no map and no BEV."""
     root = Path(data_root)
     shards = dataset_shards(root)[:max_episodes]
-    if setup != "gt-map" and features is None:
+    if setup in FEATURE_SETUPS and features is None:
         raise ValueError(f"setup {setup!r} reads the map model's outputs: pass features (a `bevenv cache-features` folder)")
     if features is not None:
         feature_manifest = read_feature_manifest(features)
@@ -133,13 +134,14 @@ def gt_maps(data_root: str | Path, samples: list[Sample]) -> list[VectorMap]:
     return out
 
 
-def training_scene(sample: Sample, cfg: HivtConfig) -> dict:
-    """The model-input scene of a sample, with its future, for training."""
+def training_scene(sample: Sample, cfg: HivtConfig, agents: np.ndarray | None = None) -> dict:
+    """The model-input scene of a sample, with its future; its ``target`` agents are
+    ``agents`` (default the ones to learn from, ``train_mask``)."""
     vmap = sample.vmap if cfg.uses_map else None
     return scene_from_arrays(
         sample.agents, vmap.points if vmap else np.zeros((0, 20, 2), np.float32),
         vmap.classes if vmap else np.zeros(0, np.int64),
         vmap.laplace_scale if vmap is not None and cfg.setup == "unc" else None,
-        sample.train_mask, cfg.lane_points, bev=sample.bev if cfg.uses_bev else None,
+        sample.train_mask if agents is None else agents, cfg.lane_points, bev=sample.bev if cfg.uses_bev else None,
         future=sample.future, future_valid=sample.future_valid,
     )

@@ -11,6 +11,7 @@ import torch.nn as nn
 
 from .config import HivtConfig
 from .embedding import AttentionBlock, FeatureEmbedding, to_local
+from .packed import PackedAgents
 
 
 class GlobalInteractor(nn.Module):
@@ -19,14 +20,16 @@ class GlobalInteractor(nn.Module):
         self.edge = FeatureEmbedding(4, cfg.embed_dim)
         self.blocks = nn.ModuleList([AttentionBlock(cfg.embed_dim, cfg.heads, cfg.dropout) for _ in range(cfg.global_layers)])
 
-    def forward(self, local: torch.Tensor, now_xy: torch.Tensor, heading: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
-        """local (B, N, D); positions (B, N, 2), heading (B, N) now; present (B, N) -> (B, N, D)."""
-        cos, sin = torch.cos(heading), torch.sin(heading)
-        rel = to_local(now_xy[:, None] - now_xy[:, :, None], cos[:, :, None], sin[:, :, None])  # (B, i, j, 2)
-        dh = heading[:, None] - heading[:, :, None]
-        edges = self.edge(torch.cat([rel, torch.cos(dh)[..., None], torch.sin(dh)[..., None]], -1))
-        mask = present[:, :, None] & present[:, None, :]
+    def forward(self, local: torch.Tensor, agents: PackedAgents) -> torch.Tensor:
+        """(A, D) -> (A, D): each agent present now attends to the agents present now in its scene."""
+        i, j = agents.pair_query, agents.pair_key
+        both = agents.present[i] & agents.present[j]
+        i, j = i[both], j[both]
+        now = agents.xy[:, -1]
+        rel = to_local(now[j] - now[i], agents.cos[i], agents.sin[i])
+        dh = agents.heading[j] - agents.heading[i]
+        edges = self.edge(torch.cat([rel, torch.cos(dh)[:, None], torch.sin(dh)[:, None]], -1))
         x = local
         for block in self.blocks:
-            x = block(x, x[:, None] + edges, mask)
+            x = block.forward_edges(x, x[j] + edges, i)
         return x

@@ -5,9 +5,10 @@ the encoder is invariant to rotating and translating the whole scene.
 
 - :class:`AgentAgentEncoder`: at each history step, each agent's motion (its displacement
   since the previous step) queries its neighbours within ``local_radius`` (their motion
-  and position relative to it).
+  and position relative to it), one edge per (pair, step) where both are observed.
 - :class:`TemporalEncoder`: a transformer over the 2 s of those per-step embeddings, read
-  out through a learned summary token; missing steps are masked.
+  out through a learned summary token; missing steps are masked; its last layer is computed
+  at the summary token only (:func:`summary_only`).
 - :class:`AgentLaneEncoder`: the summary queries the ``lane_neighbors`` nearest lane
   segments within ``local_radius`` (segment vector, position relative to the agent, class,
   and for ``unc`` the Laplace scales of both ends).
@@ -20,15 +21,16 @@ import torch.nn as nn
 
 from .config import NUM_MAP_CLASSES, HivtConfig
 from .embedding import AttentionBlock, FeatureEmbedding, to_local
+from .packed import PackedAgents
 from .scene import Scene
 
 
 def displacements(xy: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, N, T, 2) motion since the previous step (zero at the first) and where it is defined."""
+    """(..., T, 2) motion since the previous step (zero at the first) and where it is defined."""
     disp = torch.zeros_like(xy)
-    disp[:, :, 1:] = xy[:, :, 1:] - xy[:, :, :-1]
+    disp[..., 1:, :] = xy[..., 1:, :] - xy[..., :-1, :]
     ok = torch.zeros_like(valid)
-    ok[:, :, 1:] = valid[:, :, 1:] & valid[:, :, :-1]
+    ok[..., 1:] = valid[..., 1:] & valid[..., :-1]
     return disp * ok[..., None], ok
 
 
@@ -40,23 +42,21 @@ class AgentAgentEncoder(nn.Module):
         self.neighbor = FeatureEmbedding(4, cfg.embed_dim)
         self.block = AttentionBlock(cfg.embed_dim, cfg.heads, cfg.dropout)
 
-    def forward(self, scene: Scene, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-        """(B, N, T, D) per-step embeddings."""
-        xy, valid = scene.xy, scene.valid
-        b, n, t, _ = xy.shape
+    def forward(self, agents: PackedAgents) -> torch.Tensor:
+        """(A, T, D) per-step embeddings: each (agent i, step t) attends to the agents j of its
+        scene observed at t (and i at t) within ``local_radius``."""
+        xy, valid = agents.xy, agents.valid
+        a, t, _ = xy.shape
         disp, _ = displacements(xy, valid)
-        c, s = cos[:, :, None], sin[:, :, None]
-        center = self.center(to_local(disp, c, s))  # (B, N, T, D)
-        c4, s4 = cos[:, :, None, None], sin[:, :, None, None]
-        rel = xy[:, None, :, :] - xy[:, :, None, :]  # (B, i, j, T, 2): j relative to i
-        nbr_disp = disp[:, None].expand(b, n, n, t, 2)
-        feats = torch.cat([to_local(nbr_disp, c4, s4), to_local(rel, c4, s4)], -1)
-        mask = valid[:, :, None, :] & valid[:, None, :, :] & (rel.norm(dim=-1) < self.radius)  # (B, i, j, T)
-        # one attention per (scene, step): queries are agents i, per-query keys neighbours j
-        query = center.permute(0, 2, 1, 3).reshape(b * t, n, -1)
-        kv = self.neighbor(feats).permute(0, 3, 1, 2, 4).reshape(b * t, n, n, -1)
-        out = self.block(query, kv, mask.permute(0, 3, 1, 2).reshape(b * t, n, n))
-        return out.view(b, t, n, -1).permute(0, 2, 1, 3)
+        center = self.center(to_local(disp, agents.cos[:, None], agents.sin[:, None]))  # (A, T, D)
+        i, j = agents.pair_query, agents.pair_key
+        rel = xy[j] - xy[i]  # (P, T, 2): j relative to i
+        pair, step = (valid[i] & valid[j] & (rel.norm(dim=-1) < self.radius)).nonzero(as_tuple=True)
+        i, j, rel = i[pair], j[pair], rel[pair, step]
+        c, s = agents.cos[i], agents.sin[i]
+        feats = torch.cat([to_local(disp[j, step], c, s), to_local(rel, c, s)], -1)
+        out = self.block.forward_edges(center.reshape(a * t, -1), self.neighbor(feats), i * t + step)
+        return out.view(a, t, -1)
 
 
 class TemporalEncoder(nn.Module):
@@ -70,11 +70,26 @@ class TemporalEncoder(nn.Module):
         self.norm = nn.LayerNorm(d)
 
     def forward(self, steps: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """(B, N, T, D) step embeddings, (B, N, T) validity -> (B, N, D)."""
-        b, n, t, d = steps.shape
-        x = torch.cat([steps.reshape(b * n, t, d), self.summary.expand(b * n, 1, d)], 1) + self.position
-        pad = torch.cat([~valid.reshape(b * n, t), torch.zeros(b * n, 1, dtype=torch.bool)], 1)
-        return self.norm(self.layers(x, src_key_padding_mask=pad)[:, -1]).view(b, n, d)
+        """(A, T, D) step embeddings, (A, T) validity -> (A, D)."""
+        a, _, d = steps.shape
+        x = torch.cat([steps, self.summary.expand(a, 1, d)], 1) + self.position
+        pad = torch.cat([~valid, torch.zeros(a, 1, dtype=torch.bool)], 1)
+        *early, last = self.layers.layers
+        for layer in early:
+            x = layer(x, src_key_padding_mask=pad)
+        return self.norm(summary_only(last, x, pad))
+
+
+def summary_only(layer: nn.TransformerEncoderLayer, x: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
+    """The (pre-norm) layer's output at the last token (the summary) alone: (A, L, D) -> (A, D).
+
+    Equal to ``layer(x, src_key_padding_mask=pad)[:, -1]``, without the attention queries and
+    the feed-forward of the other tokens, which nothing reads after the last layer.
+    """
+    h = layer.norm1(x)
+    s = x[:, -1:] + layer.dropout1(layer.self_attn(h[:, -1:], h, h, key_padding_mask=pad, need_weights=False)[0])
+    s = s + layer.dropout2(layer.linear2(layer.dropout(layer.activation(layer.linear1(layer.norm2(s))))))
+    return s[:, 0]
 
 
 def lane_segments(scene: Scene) -> dict[str, torch.Tensor]:
@@ -98,18 +113,18 @@ class AgentLaneEncoder(nn.Module):
         self.cls = nn.Embedding(NUM_MAP_CLASSES, cfg.embed_dim)
         self.block = AttentionBlock(cfg.embed_dim, cfg.heads, cfg.dropout)
 
-    def forward(self, agents: torch.Tensor, scene: Scene, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    def forward(self, local: torch.Tensor, agents: PackedAgents, scene: Scene) -> torch.Tensor:
+        """(A, D) -> (A, D): each agent attends to its scene's nearest segments within ``local_radius``."""
         seg = lane_segments(scene)
-        now = scene.xy[:, :, -1]  # (B, N, 2)
-        dist = (seg["mid"][:, None] - now[:, :, None]).norm(dim=-1)  # (B, N, S)
-        dist = dist.masked_fill(~seg["valid"][:, None], float("inf"))
-        k = min(self.k, dist.shape[-1])
-        near, idx = dist.topk(k, dim=-1, largest=False)  # (B, N, k)
-        pick = lambda x: torch.gather(x[:, None].expand(-1, idx.shape[1], *x.shape[1:]), 2,
-                                      idx.view(*idx.shape, *([1] * (x.dim() - 2))).expand(*idx.shape, *x.shape[2:]))
-        c, s = cos[:, :, None], sin[:, :, None]
-        feats = [to_local(pick(seg["vector"]), c, s), to_local(pick(seg["mid"]) - now[:, :, None], c, s)]
+        now = agents.xy[:, -1]  # (A, 2)
+        dist = (seg["mid"][agents.scene] - now[:, None]).norm(dim=-1)  # (A, S)
+        dist = dist.masked_fill(~seg["valid"][agents.scene], float("inf"))
+        near, nearest = dist.topk(min(self.k, dist.shape[-1]), dim=-1, largest=False)  # (A, k)
+        agent, slot = (near < self.radius).nonzero(as_tuple=True)
+        at = (agents.scene[agent], nearest[agent, slot])  # each edge's segment
+        c, s = agents.cos[agent], agents.sin[agent]
+        feats = [to_local(seg["vector"][at], c, s), to_local(seg["mid"][at] - now[agent], c, s)]
         if self.with_scale:
-            feats.append(pick(seg["scale"]))
-        kv = self.lane(torch.cat(feats, -1)) + self.cls(pick(seg["cls"]))
-        return self.block(agents, kv, near < self.radius)
+            feats.append(seg["scale"][at])
+        kv = self.lane(torch.cat(feats, -1)) + self.cls(seg["cls"][at])
+        return self.block.forward_edges(local, kv, agent)

@@ -4,7 +4,7 @@ The decoder's trajectories are offsets from a constant-velocity anchor
 (:func:`constant_velocity_anchor`). Map setups (:mod:`.config`) change only the agent-map part: ``gt-map``, ``baseline`` and
 ``unc`` run agent-lane attention over vector-map segments; ``bev`` replaces it with
 agent-BEV attention whose output is concatenated with the agent-agent (temporal) embedding
-and linearly projected, as in the paper's Sec. 3.1.
+and linearly projected, as in the paper's Sec. 3.1; ``none`` has no agent-map part.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from .decoder import MultimodalDecoder
 from .embedding import to_ego, to_local
 from .global_interactor import GlobalInteractor
 from .local_encoder import AgentAgentEncoder, AgentLaneEncoder, TemporalEncoder
+from .packed import pack
 from .scene import Scene
 
 
@@ -32,25 +33,26 @@ class HivtModel(nn.Module):
         if cfg.uses_bev:
             self.agent_bev = AgentBevAttention(cfg)
             self.fuse_bev = nn.Linear(2 * cfg.embed_dim, cfg.embed_dim)
-        else:
+        elif cfg.uses_map:
             self.agent_lane = AgentLaneEncoder(cfg)
         self.interactor = GlobalInteractor(cfg)
         self.decoder = MultimodalDecoder(cfg, NUM_MODES, FUTURE_STEPS)
 
     def forward(self, scene: Scene) -> dict[str, torch.Tensor]:
-        """Decoder outputs in each agent's frame (see :func:`to_ego_frame`)."""
-        cos, sin = torch.cos(scene.heading), torch.sin(scene.heading)
-        steps = self.agent_agent(scene, cos, sin)
-        local = self.temporal(steps, scene.valid)
-        now = scene.xy[:, :, -1]
+        """Decoder outputs in each agent's frame (see :func:`to_ego_frame`); zeros on padding rows."""
+        agents = pack(scene)
+        local = self.temporal(self.agent_agent(agents), agents.valid)
         if self.cfg.uses_bev:
             if scene.bev is None:
                 raise ValueError("the bev setup needs scene.bev (the map model's BEV grid)")
-            local = self.fuse_bev(torch.cat([local, self.agent_bev(scene.bev, now, cos, sin)], -1))
-        else:
-            local = self.agent_lane(local, scene, cos, sin)
-        glob = self.interactor(local, now, scene.heading, scene.present)
-        out = self.decoder(local, glob)
+            cos, sin = torch.cos(scene.heading), torch.sin(scene.heading)
+            bev = self.agent_bev(scene.bev, scene.xy[:, :, -1], cos, sin)[agents.scene, agents.row]
+            local = self.fuse_bev(torch.cat([local, bev], -1))
+        elif self.cfg.uses_map:
+            local = self.agent_lane(local, agents, scene)
+        glob = self.interactor(local, agents)
+        out = {k: agents.unpack(v[0]) for k, v in self.decoder(local[None], glob[None]).items()}
+        cos, sin = torch.cos(scene.heading), torch.sin(scene.heading)
         out["loc"] = out["loc"] + constant_velocity_anchor(scene, cos, sin)[:, :, None]
         return out
 

@@ -26,6 +26,7 @@ REQUIRES = {
     "baseline": frozenset({"history", "vector_map"}),
     "unc": frozenset({"history", "vector_map", "map_uncertainty"}),
     "bev": frozenset({"history", "bev"}),
+    "none": frozenset({"history"}),
 }
 
 

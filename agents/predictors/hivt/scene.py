@@ -5,7 +5,8 @@ agent histories (row 0 the ego), the map as lane polylines (GT or decoded, with 
 scales for ``unc``), the BEV grid (``bev``), and, for training, the futures. Scenes are
 built from bevenv's own containers (:func:`scene_from_inputs`) or from dataset arrays
 (:func:`scene_from_arrays`), so training and the in-loop predictor see the same thing.
-Batches pad agents and lanes to the batch's largest scene.
+Batches pad agents and lanes to the batch's largest scene; for training, a dataset's scenes
+are stacked once (:class:`StackedScenes`) and a batch is an index into them.
 """
 
 from __future__ import annotations
@@ -83,6 +84,10 @@ def scene_from_arrays(agents: dict, map_points, map_classes, map_scale, target, 
                   map_scale, lane_points, bev, future, future_valid)
 
 
+AGENT_FIELDS = ("xy", "valid", "heading", "target")  # the Scene fields with agents on axis 1 (and the futures)
+LANE_FIELDS = ("lanes", "lane_class", "lane_valid", "lane_scale")  # those with lanes on axis 1
+
+
 def collate(scenes: list[dict]) -> Scene:
     """Pad agents and lanes to the largest scene and stack into tensors."""
     b = len(scenes)
@@ -98,9 +103,9 @@ def collate(scenes: list[dict]) -> Scene:
     }
     for i, s in enumerate(scenes):
         k, m = s["xy"].shape[0], s["lanes"].shape[0]
-        for key in ("xy", "valid", "heading", "target"):
+        for key in AGENT_FIELDS:
             out[key][i, :k] = s[key]
-        for key in ("lanes", "lane_class", "lane_valid", "lane_scale"):
+        for key in LANE_FIELDS:
             out[key][i, :m] = s[key]
     tensors = {k: torch.from_numpy(v) for k, v in out.items()}
     if first["bev"] is not None:
@@ -115,3 +120,38 @@ def collate(scenes: list[dict]) -> Scene:
         tensors["future"], tensors["future_valid"] = torch.from_numpy(future), torch.from_numpy(fvalid)
     return Scene(**tensors)
 
+
+@dataclass
+class StackedScenes:
+    """Every scene of a dataset padded into one :class:`Scene`, built once; a batch is an index into it.
+
+    ``batch(indices)`` equals ``collate`` of those scenes (padded to the batch's largest scene,
+    not the dataset's) without any per-scene work. BEV grids stay one array per scene (the
+    samples' own): stacking them would copy the largest array of the dataset.
+    """
+
+    scenes: Scene  # (S, N, ...) with N, L the dataset's largest; bev None
+    num_agents: torch.Tensor  # (S,)
+    num_lanes: torch.Tensor  # (S,)
+    bev: list[np.ndarray] | None  # (C, H, W) per scene
+
+    @classmethod
+    def of(cls, scenes: list[dict]) -> StackedScenes:
+        if not scenes:
+            raise ValueError("no scenes to stack")
+        stacked = collate([{**s, "bev": None} for s in scenes])
+        return cls(stacked, torch.tensor([s["xy"].shape[0] for s in scenes]), torch.tensor([s["lanes"].shape[0] for s in scenes]),
+                   None if scenes[0]["bev"] is None else [s["bev"] for s in scenes])
+
+    def __len__(self) -> int:
+        return len(self.num_agents)
+
+    def batch(self, indices) -> Scene:
+        idx = torch.as_tensor(indices, dtype=torch.long)
+        n, lanes = max(1, int(self.num_agents[idx].max())), max(1, int(self.num_lanes[idx].max()))
+        take = {**{k: getattr(self.scenes, k)[idx, :n] for k in (*AGENT_FIELDS, "future", "future_valid")
+                   if getattr(self.scenes, k) is not None},
+                **{k: getattr(self.scenes, k)[idx, :lanes] for k in LANE_FIELDS}}
+        if self.bev is not None:
+            take["bev"] = torch.from_numpy(np.stack([self.bev[i] for i in idx.tolist()]).astype(np.float32))
+        return Scene(**take)
