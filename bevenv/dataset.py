@@ -101,6 +101,25 @@ def agent_cues(states: list[WorldState], track_ids: np.ndarray) -> dict[str, np.
     return out
 
 
+def zone_frames(states: list[WorldState], pad_to: int) -> dict[str, np.ndarray]:
+    """Each frame's work zones (bevenv.work_zones) in that frame's ego frame, padded to
+    ``pad_to`` rows: ``zone_mask`` (frames, pad_to) says which rows are real."""
+    n = len(states)
+    out = {"zone_mask": np.zeros((n, pad_to), bool), "zone_start": np.zeros((n, pad_to, 2), np.float32),
+           "zone_end": np.zeros((n, pad_to, 2), np.float32), "zone_outline": np.zeros((n, pad_to) + states[0].zone_outline.shape[1:], np.float32),
+           "zone_length": np.zeros((n, pad_to), np.float32), "zone_width": np.zeros((n, pad_to), np.float32),
+           "zone_lane": np.zeros((n, pad_to), np.int8), "zone_kind": np.zeros((n, pad_to), np.int8)}
+    for f, state in enumerate(states):
+        z = state.num_zones
+        to_ego = frames.world_to_ego_matrix(state.xy[0], state.heading[0])
+        out["zone_mask"][f, :z] = True
+        for name in ("zone_start", "zone_end", "zone_outline"):
+            out[name][f, :z] = frames.apply(to_ego, getattr(state, name).reshape(-1, 2)).reshape(getattr(state, name).shape)
+        for name in ("zone_length", "zone_width", "zone_lane", "zone_kind"):
+            out[name][f, :z] = getattr(state, name)
+    return out
+
+
 def _encode_png(images: np.ndarray) -> list[bytes]:
     return [cv2.imencode(".png", img[..., ::-1])[1].tobytes() for img in images]
 
@@ -142,6 +161,7 @@ def rollout_shard(spec: DatasetSpec, scenario: str, seed: int) -> dict[str, np.n
         out[f"agents_{key}"] = stack(lambda o: o["agents"][key])
     for key, value in agent_cues([states[t] for t in keep], out["agents_track_ids"]).items():
         out[f"agents_{key}"] = value
+    out.update(zone_frames([states[t] for t in keep], env.config.max_work_zones))
     if "map" in observations[0]:
         for key in ("points", "classes", "instance_ids", "mask"):
             out[f"map_{key}"] = stack(lambda o: o["map"][key])

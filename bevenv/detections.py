@@ -11,7 +11,7 @@ detection keeps its error as the history slides. The ego is always kept, without
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
+from dataclasses import replace
 
 import numpy as np
 
@@ -29,7 +29,7 @@ def observed_state(state: WorldState, visible: np.ndarray, sigma_xy: float, sigm
     noise_xy = rng.normal(0.0, 1.0, (n, 2)) * sigma_xy
     noise_heading = rng.normal(0.0, 1.0, n) * sigma_heading
     noise_xy[0], noise_heading[0] = 0.0, 0.0
-    per_vehicle = {f.name: getattr(state, f.name)[keep] for f in fields(state) if f.name not in state.SCENE_FIELDS}
+    per_vehicle = {name: getattr(state, name)[keep] for name in state.vehicle_fields()}
     per_vehicle["xy"] = per_vehicle["xy"] + noise_xy
     per_vehicle["heading"] = per_vehicle["heading"] + noise_heading
     return replace(state, **per_vehicle)

@@ -34,6 +34,7 @@ from .render.topdown import camera_mosaic, compose, topdown_panel
 from .scenarios import Scenario, get_scenario
 from . import signals
 from .detections import TRACK_MODES, observed_state, visible_vehicles
+from . import work_zones as zoning
 from .signals import SignalConfig, SignalTracker
 from .vehicle_types import CATEGORIES, MIXES, VehicleTypes
 from .trajectory_action import check_trajectory_action, hand_ego_to_tracker, trajectory_space
@@ -125,6 +126,10 @@ class EnvConfig:
     # bevenv.neighbours: highway-env's neighbour search and collision checks vectorised, the
     # same traffic (tested); False runs highway-env's own loops
     neighbour_index: bool = True
+    # Work zones (bevenv.work_zones): expected zones per km of road where one may go. None: the
+    # scenario's default (0 in the stock scenarios, zoning.TOWN_RATE on Town maps).
+    work_zones: float | None = None
+    max_work_zones: int = zoning.MAX_ZONES  # info["world_state"]'s zone rows are padded to this many
     highway_config: dict = field(default_factory=dict)  # passed through to highway-env
 
     @classmethod
@@ -146,7 +151,7 @@ class EnvConfig:
         for name in ("depth", "gt_map"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
-        for name in ("max_agents", "max_map_elements", "max_world_vehicles", "substeps"):
+        for name in ("max_agents", "max_map_elements", "max_world_vehicles", "max_work_zones", "substeps"):
             if not _is_int(getattr(self, name)) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
         if not _is_number(self.agent_radius) or not 0 < self.agent_radius < np.inf:
@@ -170,6 +175,8 @@ class EnvConfig:
         for name in ("detection_sigma", "detection_heading_sigma"):
             if not _is_number(getattr(self, name)) or not 0 <= getattr(self, name) < np.inf:
                 raise ValueError(f"{name} must be a finite number >= 0, got {getattr(self, name)!r}")
+        if self.work_zones is not None and (not _is_number(self.work_zones) or not 0 <= self.work_zones < np.inf):
+            raise ValueError(f"work_zones must be None (the scenario's default) or a finite number of zones per km >= 0, got {self.work_zones!r}")
         if self.vehicle_mix not in MIXES:
             raise ValueError(f"vehicle_mix must be one of {list(MIXES)}, got {self.vehicle_mix!r}")
         if not isinstance(self.highway_config, dict):
@@ -215,7 +222,11 @@ class BevEnv(gym.Env):
         self._tracks = TrackIds()
         self._signals = SignalTracker(self.config.signal_config(), STEP_SECONDS)
         self._types = VehicleTypes(self.config.vehicle_mix)
-        self._episode_seed = 0  # drawn at every reset: driver styles, categories, detection noise
+        self._episode_seed = 0  # drawn at every reset: driver styles, categories, detection noise, work zones
+        self._zone_rate = zoning.default_rate(self._sim) if self.config.work_zones is None else float(self.config.work_zones)
+        self._zones: list[zoning.WorkZone] = []
+        self._zone_parts = zoning.ZoneParts.concat([])
+        self._zone_fields: dict[str, np.ndarray] = {}
         self._history = History(HISTORY_STEPS)
         self._geometry: RoadGeometry | None = None
         self._canvas: GroundCanvas | None = None
@@ -304,6 +315,7 @@ class BevEnv(gym.Env):
         self._episode_seed = int(self.np_random.integers(2**31))
         self._signals.reset(self._episode_seed)
         self._types.reset(self._episode_seed)
+        self._place_work_zones()
         self._history.reset()
         timings = {"sim": (time.perf_counter() - start) * 1e3}
         obs, info = self._observe(timings)
@@ -321,6 +333,8 @@ class BevEnv(gym.Env):
             self._driver.execute(trajectory)
             action = None
         _, reward, terminated, truncated, sim_info = self._sim.step(action)
+        if self._zones:  # vehicles that entered the map meanwhile
+            zoning.make_zone_aware(self._sim.road.vehicles, skip=self._agent_ego())
         self._step += 1
         timings = {"sim": (time.perf_counter() - start) * 1e3}
         obs, info = self._observe(timings)
@@ -340,6 +354,30 @@ class BevEnv(gym.Env):
 
     def close(self):
         self._sim.close()
+
+    def _place_work_zones(self) -> None:
+        """Draw the episode's work zones (their own stream after the episode seed, so the
+        simulator's and every other stream are untouched) and put them on the road."""
+        road = self._sim.road
+        rng = np.random.default_rng([self._episode_seed, zoning.ZONE_STREAM])
+        town = getattr(self._sim, "town_map", None)
+        ego = self._sim.vehicle
+        candidates = zoning.stretches(road.network, np.asarray(ego.position), float(ego.heading), town) if self._zone_rate > 0 else []
+        self._zones = zoning.draw_zones(rng, candidates, self._zone_rate)
+        self._zone_parts = zoning.ZoneParts.concat([zoning.zone_parts(z, road.network) for z in self._zones])
+        self._zone_fields = zoning.world_fields(self._zones, road.network)
+        if self._zones:
+            zoning.install(road, self._zones, keep=self._sim.vehicle)
+            zoning.make_zone_aware(road.vehicles, skip=self._agent_ego())
+
+    def _agent_ego(self):
+        """The ego when something other than highway-env's IDM/MOBIL drives it, else None."""
+        return None if self.config.ego == "autopilot" else self._sim.vehicle
+
+    @property
+    def work_zones(self) -> list[zoning.WorkZone]:
+        """The episode's work zones (lane, start and end along it, kind)."""
+        return list(self._zones)
 
     # ------------------------------------------------------------------ observation
     @property
@@ -362,7 +400,7 @@ class BevEnv(gym.Env):
         ego = self._sim.vehicle
         network = self._sim.road.network
         state = snapshot(self._step, ego, self._sim.road.vehicles, self._tracks,
-                         lambda vehicles, ids: self._vehicle_extras(vehicles, ids, network))
+                         lambda vehicles, ids: {**self._vehicle_extras(vehicles, ids, network), **self._zone_fields})
         t1 = time.perf_counter()
         # Rendered first: with tracks="visible" the histories keep only what the cameras show.
         self._canvas.update(state.xy[0])
@@ -394,7 +432,7 @@ class BevEnv(gym.Env):
         timings.update(history=(t1 - t0 + t3 - t2) * 1e3, map=(t4 - t3) * 1e3, render=(t2 - t1) * 1e3)
         self._last_obs = obs
         self.last_timings = timings
-        info = {"step": self._step, "timestamp": self._step * STEP_SECONDS, "world_state": state.as_dict(pad_to=c.max_world_vehicles)}
+        info = {"step": self._step, "timestamp": self._step * STEP_SECONDS, "world_state": state.as_dict(pad_to=c.max_world_vehicles, zones_pad_to=c.max_work_zones)}
         return obs, info
 
     def _vehicle_extras(self, vehicles: list, ids: np.ndarray, network) -> dict[str, np.ndarray]:
@@ -403,21 +441,25 @@ class BevEnv(gym.Env):
         return {**{f.name: getattr(cues, f.name) for f in fields(cues)}, "category": category, "height": height}
 
     def _boxes(self, state: WorldState) -> Boxes:
-        """Every vehicle but the ego (the cameras ride on it), plus static obstacles."""
+        """Every vehicle but the ego (the cameras ride on it), then highway-env's static
+        obstacles, then the work zones' cones and barriers (their closure blocks are not drawn)."""
         to_ego = frames.world_to_ego_matrix(state.xy[0], state.heading[0])
-        objects = list(self._sim.road.objects)
-        xy = np.concatenate([state.xy[1:], np.array([o.position for o in objects]).reshape(-1, 2)])
-        heading = np.concatenate([state.heading[1:], [o.heading for o in objects]])
-        size = np.concatenate([state.size[1:], np.array([[o.LENGTH, o.WIDTH] for o in objects]).reshape(-1, 2)])
+        objects = [o for o in self._sim.road.objects if not isinstance(o, zoning.ClosureBlock)]
+        parts = self._zone_parts
+        n_static = len(objects) + len(parts.xy)
+        xy = np.concatenate([state.xy[1:], np.array([o.position for o in objects]).reshape(-1, 2), parts.xy])
+        heading = np.concatenate([state.heading[1:], [o.heading for o in objects], parts.heading])
+        size = np.concatenate([state.size[1:], np.array([[o.LENGTH, o.WIDTH] for o in objects]).reshape(-1, 2), parts.size[:, :2]])
         colors = [palette.vehicle_color(i) for i in state.track_ids[1:]] + [palette.ASPHALT] * len(objects)
         return Boxes(
             xy=frames.apply(to_ego, xy),
             yaw=frames.world_to_ego_heading(heading, state.heading[0]),
             length=size[:, 0],
             width=size[:, 1],
-            height=np.concatenate([state.height[1:], np.full(len(objects), VEHICLE_HEIGHT)]),
-            colors=np.array(colors, np.uint8).reshape(-1, 3),
-            lamps=np.concatenate([_lamp_states(state)[1:], np.zeros((len(objects), 3), bool)]),
+            height=np.concatenate([state.height[1:], np.full(len(objects), VEHICLE_HEIGHT), parts.size[:, 2]]),
+            colors=np.concatenate([np.array(colors, np.uint8).reshape(-1, 3), parts.colors]),
+            lamps=np.concatenate([_lamp_states(state)[1:], np.zeros((n_static, 3), bool)]),
+            outlined=None if not len(parts.xy) else np.r_[np.ones(len(state.xy) - 1 + len(objects), bool), np.zeros(len(parts.xy), bool)],
         )
 
     def _pad_map(self, vmap: VectorMap) -> dict:

@@ -16,22 +16,29 @@ import numpy as np
 
 from . import frames
 from .vehicle_types import DEFAULT_HEIGHT
+from .work_zones import OUTLINE_POINTS
 from .types import HISTORY_STEPS, AgentHistory
 
 
 # Per-vehicle fields beyond highway-env's kinematics, and their values when not given.
 _EXTRA_FIELDS = {"signal": (np.int8, 0), "indicator_lit": (bool, False), "braking": (bool, False),
                  "next_turn": (np.int8, 0), "category": (np.int8, 0), "height": (np.float64, DEFAULT_HEIGHT)}
+# Per work zone (bevenv.work_zones): dtype and the shape of one row; none when not given.
+_ZONE_FIELDS = {"zone_start": (np.float64, (2,)), "zone_end": (np.float64, (2,)), "zone_length": (np.float64, ()),
+                "zone_width": (np.float64, ()), "zone_lane": (np.int8, ()), "zone_kind": (np.int8, ()),
+                "zone_outline": (np.float64, (2 * OUTLINE_POINTS, 2))}
 
 
 @dataclass(frozen=True)
 class WorldState:
     """Every vehicle on the road at one step, world frame; row 0 is the ego.
 
-    Every field is per vehicle (first axis V) except those in ``SCENE_FIELDS``.
+    Every field is per vehicle (first axis V) except those in ``SCENE_FIELDS`` and the
+    work zones' ``ZONE_FIELDS`` (first axis Z, one row per zone).
     """
 
     SCENE_FIELDS: ClassVar[tuple[str, ...]] = ("step",)
+    ZONE_FIELDS: ClassVar[tuple[str, ...]] = tuple(_ZONE_FIELDS)
 
     step: int
     track_ids: np.ndarray  # (V,) int64, ascending: the ego (id 0) first
@@ -49,32 +56,59 @@ class WorldState:
     next_turn: np.ndarray | None = None  # (V,) int8: the route's next turn, signalled or not
     category: np.ndarray | None = None  # (V,) int8: car, van, truck, bus
     height: np.ndarray | None = None  # (V,) m
+    # Work zones (bevenv.work_zones), world frame: where each closure starts and ends on its
+    # lane's centre, its length along the lane, the lane's width and index on its road
+    # (highway-env's, 0 leftmost), CONES or BARRIERS, and the closed lane's outline (one
+    # edge forward, the other back). No zones when not given.
+    zone_start: np.ndarray | None = None  # (Z, 2)
+    zone_end: np.ndarray | None = None  # (Z, 2)
+    zone_length: np.ndarray | None = None  # (Z,) m
+    zone_width: np.ndarray | None = None  # (Z,) m
+    zone_lane: np.ndarray | None = None  # (Z,) int8
+    zone_kind: np.ndarray | None = None  # (Z,) int8
+    zone_outline: np.ndarray | None = None  # (Z, 2 * OUTLINE_POINTS, 2)
 
     def __post_init__(self):
         n = len(self.track_ids)
         for name, (dtype, value) in _EXTRA_FIELDS.items():
             if getattr(self, name) is None:
                 object.__setattr__(self, name, np.full(n, value, dtype))
+        for name, (dtype, row) in _ZONE_FIELDS.items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.zeros((0,) + row, dtype))
+
+    @classmethod
+    def vehicle_fields(cls) -> tuple[str, ...]:
+        """The names of the per-vehicle fields (first axis V)."""
+        return tuple(f.name for f in fields(cls) if f.name not in cls.SCENE_FIELDS + cls.ZONE_FIELDS)
 
     @property
     def num_vehicles(self) -> int:
         return len(self.track_ids)
 
-    def as_dict(self, pad_to: int | None = None) -> dict:
+    @property
+    def num_zones(self) -> int:
+        return len(self.zone_length)
+
+    def as_dict(self, pad_to: int | None = None, zones_pad_to: int | None = None) -> dict:
         """Plain arrays (for ``info``, where Gymnasium compares and vector envs stack them).
 
         With ``pad_to``, every per-vehicle array (first axis = number of vehicles) is padded
         to that many rows (track id -1, zeros elsewhere) and ``count`` says how many are
-        real, so states with different numbers of vehicles have one shape.
+        real, so states with different numbers of vehicles have one shape; likewise the
+        zone arrays to ``zones_pad_to`` rows, ``zone_count`` real.
         """
-        out = {"count": np.int64(self.num_vehicles)}
+        out = {"count": np.int64(self.num_vehicles), "zone_count": np.int64(self.num_zones)}
         for f in fields(self):
             value = getattr(self, f.name)
-            if pad_to is not None and f.name not in self.SCENE_FIELDS:
-                if self.num_vehicles > pad_to:
-                    raise ValueError(f"{self.num_vehicles} vehicles exceed max_world_vehicles={pad_to}: raise that env option")
-                padded = np.full((pad_to,) + value.shape[1:], -1 if f.name == "track_ids" else 0, value.dtype)
-                padded[: self.num_vehicles] = value
+            zone = f.name in self.ZONE_FIELDS
+            rows, limit = (self.num_zones, zones_pad_to) if zone else (self.num_vehicles, pad_to)
+            if limit is not None and f.name not in self.SCENE_FIELDS:
+                if rows > limit:
+                    option = "max_work_zones" if zone else "max_world_vehicles"
+                    raise ValueError(f"{rows} {'work zones' if zone else 'vehicles'} exceed {option}={limit}: raise that env option")
+                padded = np.full((limit,) + value.shape[1:], -1 if f.name == "track_ids" else 0, value.dtype)
+                padded[:rows] = value
                 value = padded
             out[f.name] = value
         return out
@@ -82,14 +116,15 @@ class WorldState:
     @classmethod
     def from_dict(cls, data: dict) -> "WorldState":
         """The state back from :meth:`as_dict` (padded or not); extra per-vehicle fields
-        missing from older records take their defaults."""
+        and zones missing from older records take their defaults."""
         n = int(data["count"]) if "count" in data else len(data["track_ids"])
+        z = int(data["zone_count"]) if "zone_count" in data else None
         values = {}
         for f in fields(cls):
-            if f.name not in data and f.name in _EXTRA_FIELDS:
+            if f.name not in data and (f.name in _EXTRA_FIELDS or f.name in _ZONE_FIELDS):
                 continue
             value = data[f.name]
-            values[f.name] = value if f.name in cls.SCENE_FIELDS else value[:n]
+            values[f.name] = value if f.name in cls.SCENE_FIELDS else value[:z] if f.name in _ZONE_FIELDS else value[:n]
         return cls(**values)
 
     @property

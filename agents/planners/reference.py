@@ -4,7 +4,8 @@
 the centerline of the ego's lane on its navigation route (``obs["route"]``) with an IDM
 speed profile up to the lane's speed limit, behind the vehicles that block the lane now or
 will enter it before the ego passes, read from the true current state of every observed
-vehicle continued at constant velocity (privileged: no perception, no forecaster). It
+vehicle continued at constant velocity (privileged: no perception, no forecaster), and
+behind work-zone closures on the lane (``obs["route"]["closures"]``). It
 keeps its lane, as nuPlan's IDM planner does. Its rollout of each scenario and seed gives
 the progress that the closed-loop ``progress`` metric is normalised by (nuPlan normalises
 by the logged expert).
@@ -19,7 +20,7 @@ import numpy as np
 
 from ...planner import Planner, register_planner
 from ...types import Forecast
-from .trajectory import IDMParams, constant_velocity_futures, idm_trajectory, route_path, speed_limit
+from .trajectory import IDMParams, constant_velocity_futures, idm_trajectory, route_path, speed_limit, with_standing
 
 
 @register_planner("reference")
@@ -33,8 +34,8 @@ class ReferencePlanner(Planner):
 
     def act(self, observation: dict, forecast: Forecast | None) -> np.ndarray:
         """The ego-frame IDM trajectory (40 rows of x, y, heading, speed); ``forecast`` is unused."""
-        return idm_trajectory(observation, route_path(observation), constant_velocity_futures(observation),
-                              speed_limit(observation), self.params)
+        futures = with_standing(constant_velocity_futures(observation), observation["route"].get("closures"))
+        return idm_trajectory(observation, route_path(observation), futures, speed_limit(observation), self.params)
 
 
 @register_planner("autopilot")

@@ -13,7 +13,8 @@ sampled once per episode, so a step costs a few projections and array cuts.
 
 ``obs["route"]`` layout: ``paths`` (3, P, 2) float32 for [the lane LANE_LEFT goes to, the
 current lane, the lane LANE_RIGHT goes to]; ``valid`` (3,) bool; ``speed_limit`` (m/s of the
-current lane, NaN when unknown); ``spacing`` and ``back`` (m).
+current lane, NaN when unknown); ``spacing`` and ``back`` (m); ``closures`` (M, 4) float32:
+the work zones' closure blocks within 250 m (x, y, length, width; none without zones).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from ... import frames
+from ...work_zones import ClosureBlock
 
 ROUTE_POINTS = 128
 ROUTE_SPACING = 1.0  # m
@@ -29,6 +31,7 @@ MAX_SEGMENTS = 8
 BRIDGE_GAP_M = 1.0  # a gap between consecutive lanes wider than this is bridged
 BRIDGE_REACH_M = 3.0  # a bridging lane passes this close to both ends of the gap
 BRIDGE_MAX_M = 30.0
+CLOSURE_RANGE = 250.0  # m: work-zone closures reported this far from the ego (room to stop from 30 m/s at 2 m/s^2)
 
 
 def _arc(points: np.ndarray) -> np.ndarray:
@@ -48,6 +51,17 @@ def _project(center: np.ndarray, arc: np.ndarray, point: np.ndarray) -> tuple[fl
 def _heading(points: np.ndarray, at_end: bool) -> float:
     d = points[-1] - points[-2] if at_end else points[1] - points[0]
     return float(np.arctan2(d[1], d[0]))
+
+
+def _closures(road, to_ego: np.ndarray) -> np.ndarray:
+    """(M, 4) float32 ego-frame x, y, length, width of the work zones' closure blocks
+    (bevenv.work_zones) within CLOSURE_RANGE: road works the navigation knows of."""
+    blocks = [o for o in road.objects if isinstance(o, ClosureBlock)]
+    if not blocks:
+        return np.zeros((0, 4), np.float32)
+    xy = frames.apply(to_ego, np.array([b.position for b in blocks], np.float64))
+    out = np.column_stack([xy, [b.LENGTH for b in blocks], [b.WIDTH for b in blocks]]).astype(np.float32)
+    return out[np.linalg.norm(xy, axis=1) <= CLOSURE_RANGE]
 
 
 class RouteProvider:
@@ -89,7 +103,7 @@ class RouteProvider:
                 valid[i] = True
         limit = getattr(network.get_lane(key), "speed_limit", None)
         return {"paths": paths, "valid": valid, "speed_limit": float(limit) if limit is not None else float("nan"),
-                "spacing": self.spacing, "back": self.back}
+                "spacing": self.spacing, "back": self.back, "closures": _closures(sim.road, to_ego)}
 
     # ------------------------------------------------------------------ one lane
     def _path(self, network, key, route, position) -> np.ndarray | None:

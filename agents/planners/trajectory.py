@@ -174,6 +174,16 @@ def constant_velocity_futures(observation: dict, steps: int = HORIZON_STEPS) -> 
     return AgentFutures(xy[:, None] + t[None, :, None] * vel[:, None], size, ids)
 
 
+def with_standing(futures: AgentFutures, obstacles: np.ndarray | None) -> AgentFutures:
+    """``futures`` plus standing obstacles ((M, 4) x, y, length, width, ego frame; track id -1)."""
+    if obstacles is None or len(obstacles) == 0:
+        return futures
+    obstacles = np.asarray(obstacles, np.float64)
+    xy = np.repeat(obstacles[:, None, :2], futures.xy.shape[1], axis=1)
+    return AgentFutures(np.concatenate([futures.xy, xy]), np.concatenate([futures.size, obstacles[:, 2:]]),
+                        np.r_[futures.track_ids, np.full(len(obstacles), -1, np.asarray(futures.track_ids).dtype)])
+
+
 # ---------------------------------------------------------------------- IDM
 def blocking_leaders(path: Path, futures: AgentFutures, ego_s: float, ego_speed: float, ego_width: float,
                      params: IDMParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -45,6 +45,9 @@ class Boxes:
     height: np.ndarray  # (V,)
     colors: np.ndarray  # (V, 3) uint8
     lamps: np.ndarray | None = None  # (V, 3) bool: left indicator, right indicator, brake lit; None: no lamps
+    # (V,) bool: edges drawn darker (vehicles); small bright objects (cones) go without, or
+    # their few pixels would be mostly edge. None: every box.
+    outlined: np.ndarray | None = None
 
     def corners(self) -> np.ndarray:
         """(V, 8, 3) box corners in the ego frame."""
@@ -185,10 +188,11 @@ class CameraRenderer:
         lamp_pts, lamp_shown, lamp_colour = self._lamps(boxes, front)
         haze = np.clip((distance - self._fog[0]) / (self._fog[1] - self._fog[0]), 0.0, 1.0)[..., None]  # (K, V, 1)
         hazed = (1.0 - haze) * colors[None] + haze * np.array(palette.SKY_HORIZON, np.float64)
+        outlined = np.ones(len(corners), bool) if boxes.outlined is None else np.asarray(boxes.outlined, bool)
         for k, v in zip(*np.nonzero(visible)):
             shown = lamp_shown[k, v]
             out[k].append((distance[k, v], _BoxView(cam_pts[k, v], None if straddles[k, v] else fixed[k, v], front[k, v], hazed[k, v], int(v),
-                                                    lamp_pts[k, v][shown], lamp_colour[v][shown])))
+                                                    lamp_pts[k, v][shown], lamp_colour[v][shown], bool(outlined[v]))))
         return [[view for _, view in sorted(views, key=lambda d: -d[0])] for views in out]
 
     def _lamps(self, boxes: Boxes, front: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -219,7 +223,8 @@ class CameraRenderer:
             faces = np.array(faces_kept, int)
         for polygon, shade in zip(polygons, _FACE_SHADE[faces]):
             cv2.fillPoly(img, [polygon], (view.color * shade).tolist(), cv2.LINE_AA, 3)
-        cv2.polylines(img, polygons, True, (view.color * _EDGE_SHADE).tolist(), 1, cv2.LINE_AA, 3)
+        if view.outlined:
+            cv2.polylines(img, polygons, True, (view.color * _EDGE_SHADE).tolist(), 1, cv2.LINE_AA, 3)
         if len(view.lamps):
             draw_lamps(img, cam.K, view.lamps, view.lamp_colours)
         if owners is not None:  # which box each pixel shows, nearer boxes drawn over farther ones
@@ -239,6 +244,7 @@ class _BoxView:
     index: int  # the box's row in Boxes
     lamps: np.ndarray  # (n, 3) camera-frame centres of the lamps to draw
     lamp_colours: np.ndarray  # (n, 3) float
+    outlined: bool = True
 
 
 def _paint_plane_depth(depth: np.ndarray, rays: np.ndarray, quad: np.ndarray, px: np.ndarray, size: tuple[int, int]) -> None:

@@ -348,9 +348,33 @@ class TownRoad(Road):
             near = np.linalg.norm(xy[:, None] - xy[None], axis=-1) <= reach
             for i, j in zip(*np.nonzero(np.triu(near, 1))):
                 self.vehicles[i].handle_collisions(self.vehicles[j], dt)
-        for v in self.vehicles:
-            for other in self.objects:
-                v.handle_collisions(other, dt)
+        if self.objects and self.vehicles:  # the same spherical pre-check against static objects (work zones)
+            xy = np.array([v.position for v in self.vehicles])
+            obj_xy = np.array([o.position for o in self.objects])
+            reach = (np.array([v.diagonal for v in self.vehicles])[:, None] + np.array([o.diagonal for o in self.objects])[None]) / 2
+            reach += np.abs([v.speed * dt for v in self.vehicles])[:, None] + 1e-6
+            near = np.linalg.norm(xy[:, None] - obj_xy[None], axis=-1) <= reach
+            for i, j in zip(*np.nonzero(near)):
+                self.vehicles[i].handle_collisions(self.objects[j], dt)
+
+
+def idm_toward_standstill(v: IDMVehicle, gap: float, jam: float = 1.0) -> float:
+    """IDM's acceleration toward a standing obstacle ``gap`` metres ahead of ``v``'s front,
+    with a jam distance of ``jam`` metres (IDM's own leader gap is 10 m, centre to centre)."""
+    speed = max(v.speed, 0.0)
+    wanted = jam + speed * v.TIME_WANTED + speed * speed / (2.0 * np.sqrt(v.COMFORT_ACC_MAX * -v.COMFORT_ACC_MIN))
+    free = 1.0 - (speed / max(v.target_speed, 0.1)) ** v.DELTA
+    return v.COMFORT_ACC_MAX * (free - (wanted / max(gap, 0.1)) ** 2)
+
+
+def safe_to_enter(v: IDMVehicle, lane: LaneKey) -> bool:
+    """MOBIL's safety criterion alone: nobody, ``v`` included, would brake too hard if ``v``
+    entered ``lane``."""
+    if not v.road.network.get_lane(lane).is_reachable_from(v.position):
+        return False
+    ahead, behind = v.road.neighbour_vehicles(v, lane)
+    limit = -v.LANE_CHANGE_MAX_BRAKING_IMPOSED
+    return v.acceleration(ego_vehicle=behind, front_vehicle=v) >= limit and v.acceleration(ego_vehicle=v, front_vehicle=ahead) >= limit
 
 
 def _committed(v: Vehicle, gap: float) -> bool:
@@ -383,7 +407,7 @@ class TownDriver:
         limits = [self.action["acceleration"], self._braking_for_leader()]
         gap = self.road.stop_line(self)
         if gap is not None:
-            limits.append(self._stop_at(gap))
+            limits.append(idm_toward_standstill(self, gap))
         self.action["acceleration"] = max(-self.ACC_MAX, min(limits))
 
     def _braking_for_leader(self) -> float:
@@ -396,13 +420,6 @@ class TownDriver:
         gap = self.lane_distance_to(front) - (self.LENGTH + front.LENGTH) / 2
         closing = self.speed - max(front.speed, 0.0)
         return -closing ** 2 / (2.0 * max(gap - 1.0, 0.1)) if closing > 0 else np.inf
-
-    def _stop_at(self, gap: float) -> float:
-        """IDM's acceleration toward a standing obstacle ``gap`` metres ahead (a 1 m jam distance)."""
-        v = max(self.speed, 0.0)
-        wanted = 1.0 + v * self.TIME_WANTED + v * v / (2.0 * np.sqrt(self.COMFORT_ACC_MAX * -self.COMFORT_ACC_MIN))
-        free = 1.0 - (v / max(self.target_speed, 0.1)) ** self.DELTA
-        return self.COMFORT_ACC_MAX * (free - (wanted / max(gap, 0.1)) ** 2)
 
     def step(self, dt: float) -> None:
         """Brake to a stop, never into reverse: IDM's braking is not bounded at zero speed,
@@ -420,20 +437,13 @@ class TownDriver:
         current = self.lane_index[2]
         if feeding and current not in feeding:  # head for the nearest lane that feeds the route
             toward = (*self.lane_index[:2], current + int(np.sign(min(feeding, key=lambda k: abs(k - current)) - current)))
-            if self._safe_to_enter(toward):
+            if safe_to_enter(self, toward):
                 self.target_lane_index = toward
             return
         super().change_lane_policy()
         if feeding and self.target_lane_index[2] not in feeding:
             self.target_lane_index = self.lane_index
 
-    def _safe_to_enter(self, lane: LaneKey) -> bool:
-        """MOBIL's safety criterion alone: nobody, us included, would brake too hard."""
-        if not self.road.network.get_lane(lane).is_reachable_from(self.position):
-            return False
-        ahead, behind = self.road.neighbour_vehicles(self, lane)
-        limit = -self.LANE_CHANGE_MAX_BRAKING_IMPOSED
-        return self.acceleration(ego_vehicle=behind, front_vehicle=self) >= limit and self.acceleration(ego_vehicle=self, front_vehicle=ahead) >= limit
 
 
 class TownIDM(TownDriver, IDMVehicle):
