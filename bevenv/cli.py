@@ -17,6 +17,11 @@ def _scenario_list(text: str) -> list[str]:
     return [get_scenario(name).name for name in comma_list(text)]
 
 
+def _episode_counts(text: str) -> int | tuple[int, ...]:
+    counts = tuple(int(n) for n in comma_list(text))
+    return counts[0] if len(counts) == 1 else counts
+
+
 def _cmd_bench(args) -> int:
     from .eval.bench_sim import format_sim_bench, format_traffic_bench, run_sim_bench, run_traffic_bench
 
@@ -127,8 +132,9 @@ def _cmd_generate(args) -> int:
         env_options={"image_size": list(args.image_size), "depth": args.depth, "ego": args.ego},
     )
     manifest = generate(args.out, spec, workers=args.workers, progress=not args.quiet, backend=args.backend,
-                        ray_address=args.ray_address)
-    print(f"{len(manifest['shards'])} episodes in {args.out}/ (manifest.json lists them)")
+                        ray_address=args.ray_address, only=args.only)
+    done = sum(1 for e in manifest["shards"] if "sha256" in e)
+    print(f"{done} of {len(manifest['shards'])} episodes in {args.out}/ (manifest.json lists them)")
     return 0
 
 
@@ -181,7 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     gen = sub.add_parser("generate", help="rollouts to a sharded, resumable dataset on disk")
     gen.add_argument("--scenarios", type=_scenario_list, default=list(SCENARIOS), help=f"comma-separated, default all: {all_scenarios}")
-    gen.add_argument("--episodes", type=int, default=10, help="per scenario")
+    gen.add_argument("--episodes", type=_episode_counts, default=10,
+                     help="per scenario: one count for all (10), or one per scenario (40,50,200)")
     gen.add_argument("--split", choices=["train", "val", "test"], default="train")
     gen.add_argument("--seed", type=seed, default=0, help="first episode seed within the split's range")
     gen.add_argument("--steps", type=int, default=200, help="step limit per episode")
@@ -190,6 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--depth", action="store_true", help="store per-pixel depth too")
     gen.add_argument("--ego", choices=["autopilot", "agent"], default="autopilot")
     gen.add_argument("--workers", type=int, default=1)
+    gen.add_argument("--only", type=_scenario_list, default=None,
+                     help="generate only these of --scenarios now (the manifest lists all; run again without it for the rest)")
     gen.add_argument("--out", required=True)
     gen.add_argument("--quiet", action="store_true")
     add_backend_arguments(gen)

@@ -15,7 +15,11 @@ manifest from before hashes were, or a run stopped between a shard's rename and 
 manifest's update) is checked by reading every member in full (ZIP's CRC-32), and the next
 ``generate`` into the folder records its hash.
 
-Splits are disjoint by construction: each split draws its episode seeds from its own range.
+Splits are disjoint by construction: each split draws its episode seeds from its own range,
+and every generated (Town) map from the dataset's own map split (:mod:`bevenv.town.splits`):
+``Town`` draws train maps, ``TownVal`` val maps, ``TownTest`` test maps, and a dataset whose
+split is not its Town maps' split is refused before any work. The manifest records each
+Town shard's ``map_seed`` (and the shard holds it), checked against the map the episode ran.
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ from .env import BevEnv, idle_action
 from .eval.backend import Backend, Job, Progress, Resources, as_backend
 from .integrity import BadFileError, Shard, file_record, npz_bytes, read_json
 from .scenarios import get_scenario
+from .town.sim import TownSimEnv, episode_map_seed
+from .town.splits import split_of
 from .types import FUTURE_STEPS, HISTORY_STEPS
 from .world import WorldState
 
@@ -47,7 +53,7 @@ FORMAT_VERSION = 1
 @dataclass(frozen=True)
 class DatasetSpec:
     scenarios: tuple[str, ...]
-    episodes: int  # per scenario
+    episodes: int | tuple[int, ...]  # per scenario: one count for all, or one per scenario
     split: str = "train"
     seed: int = 0  # first episode seed within the split's range
     max_steps: int = 200  # per episode
@@ -57,16 +63,45 @@ class DatasetSpec:
     def __post_init__(self):
         if self.split not in SPLIT_SEED_OFFSET:
             raise ValueError(f"split must be one of {list(SPLIT_SEED_OFFSET)}, got {self.split!r}")
-        for name in ("episodes", "max_steps", "frame_stride"):
+        for name in ("max_steps", "frame_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not isinstance(self.episodes, int):
+            object.__setattr__(self, "episodes", tuple(self.episodes))
+            if len(self.episodes) != len(self.scenarios):
+                raise ValueError(f"episodes: one count for every scenario or one per scenario ({len(self.scenarios)}), "
+                                 f"got {len(self.episodes)}")
+        if min(self.episode_counts()) < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         for s in self.scenarios:
             get_scenario(s)
+        self._check_map_splits()
 
     def shards(self) -> list[tuple[str, int]]:
         """(scenario, episode seed) of every shard, in a fixed order."""
         base = SPLIT_SEED_OFFSET[self.split] + self.seed
-        return [(get_scenario(s).name, base + i) for s in self.scenarios for i in range(self.episodes)]
+        return [(get_scenario(s).name, base + i) for s, n in zip(self.scenarios, self.episode_counts()) for i in range(n)]
+
+    def episode_counts(self) -> tuple[int, ...]:
+        """The number of episodes of each scenario."""
+        return self.episodes if isinstance(self.episodes, tuple) else (self.episodes,) * len(self.scenarios)
+
+    def map_seed(self, scenario: str, seed: int) -> int | None:
+        """The generated map shard (scenario, episode seed) drives on; None for the stock layouts."""
+        sc = get_scenario(scenario)
+        if not issubclass(sc.simulator_class(), TownSimEnv):
+            return None
+        config = {**sc.config, **self.env_options.get("highway_config", {})}
+        return int(episode_map_seed(config.get("map_seed"), config.get("map_split"), seed))
+
+    def _check_map_splits(self) -> None:
+        for scenario, seed in self.shards():
+            map_seed = self.map_seed(scenario, seed)
+            if map_seed is not None and split_of(map_seed) != self.split:
+                held = {"train": "Town", "val": "TownVal", "test": "TownTest"}[self.split]
+                raise ValueError(f"a {self.split} dataset may not hold {scenario}: its episode seed {seed} drives on "
+                                 f"map {map_seed} of the {split_of(map_seed)} split; use {held} for generated maps "
+                                 f"of the {self.split} split")
 
 
 def shard_name(scenario: str, seed: int) -> str:
@@ -113,6 +148,10 @@ def rollout_shard(spec: DatasetSpec, scenario: str, seed: int) -> dict[str, np.n
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         obs, info = env.reset(seed=seed)
+        map_seed = _driven_map_seed(env)
+        if map_seed != spec.map_seed(scenario, seed):
+            raise RuntimeError(f"{scenario} episode seed {seed} drove on map {map_seed}, "
+                               f"not the manifest's {spec.map_seed(scenario, seed)}")
         for _ in range(spec.max_steps):
             observations.append(obs)
             states.append(WorldState.from_dict(info["world_state"]))
@@ -142,12 +181,19 @@ def rollout_shard(spec: DatasetSpec, scenario: str, seed: int) -> dict[str, np.n
         out[f"agents_{key}"] = stack(lambda o: o["agents"][key])
     for key, value in agent_cues([states[t] for t in keep], out["agents_track_ids"]).items():
         out[f"agents_{key}"] = value
+    if map_seed is not None:
+        out["map_seed"] = np.int64(map_seed)
     if "map" in observations[0]:
         for key in ("points", "classes", "instance_ids", "mask"):
             out[f"map_{key}"] = stack(lambda o: o["map"][key])
     if "depth" in observations[0]["cameras"]:
         out["depth"] = stack(lambda o: o["cameras"]["depth"]).astype(np.float16)
     return out
+
+
+def _driven_map_seed(env: BevEnv) -> int | None:
+    town = getattr(env.simulator, "town_map", None)
+    return None if town is None else int(town.map_seed)
 
 
 def write_shard(path: Path, blob: bytes) -> dict:
@@ -162,12 +208,27 @@ def _manifest(spec: DatasetSpec) -> dict:
     packages = {p: version(p) for p in ("bevenv", "highway-env", "gymnasium", "numpy", "opencv-python-headless")}
     return {
         "format": FORMAT_VERSION,
-        "spec": {**asdict(spec), "scenarios": list(spec.scenarios)},
+        "spec": _json_ready(asdict(spec)),
         "packages": packages,
         "history_steps": HISTORY_STEPS,
         "future_steps": FUTURE_STEPS,
-        "shards": [{"scenario": s, "seed": seed, "file": shard_name(s, seed)} for s, seed in spec.shards()],
+        "shards": [_shard_entry(spec, s, seed) for s, seed in spec.shards()],
     }
+
+
+def _json_ready(spec: dict) -> dict:
+    """The spec as JSON reads it back (tuples as lists), so a resume compares like with like."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in spec.items()}
+
+
+def _shard_entry(spec: DatasetSpec, scenario: str, seed: int) -> dict:
+    entry = {"scenario": scenario, "seed": seed, "file": shard_name(scenario, seed)}
+    map_seed = spec.map_seed(scenario, seed)
+    return entry if map_seed is None else {**entry, "map_seed": map_seed}
+
+
+def _identity(entry: dict) -> tuple:
+    return entry["scenario"], entry["seed"], entry["file"], entry.get("map_seed")
 
 
 def _check_or_write_manifest(out_dir: Path, spec: DatasetSpec) -> dict:
@@ -176,6 +237,9 @@ def _check_or_write_manifest(out_dir: Path, spec: DatasetSpec) -> dict:
         existing = read_manifest(out_dir)
         if existing["spec"] != manifest["spec"]:
             raise ValueError(f"{out_dir} holds a dataset with another spec ({existing['spec']}); use another folder")
+        if [_identity(e) for e in existing["shards"]] != [_identity(e) for e in manifest["shards"]]:
+            raise ValueError(f"{out_dir} holds shards on other maps (made before each Town episode drew its map "
+                             f"from the dataset's split); use another folder")
         return existing
     write_json_atomic(out_dir / MANIFEST, manifest)
     return manifest
@@ -212,10 +276,14 @@ def _keep_whole_shards(out_dir: Path, manifest: dict) -> list[dict]:
 
 
 def generate(out_dir: str | Path, spec: DatasetSpec, workers: int = 1, progress: bool = True,
-             backend: str | Backend = "local", ray_address: str | None = None) -> dict:
+             backend: str | Backend = "local", ray_address: str | None = None,
+             only: Sequence[str] | None = None) -> dict:
     """Write the dataset (or its missing shards) to ``out_dir``; returns the manifest.
-    ``backend`` ("local" or "ray") rolls the episodes out; shards are written here only."""
+    ``backend`` ("local" or "ray") rolls the episodes out; shards are written here only.
+    ``only`` (scenarios of the spec) writes just their shards now: the manifest lists them
+    all, and a later run without it adds the rest."""
     executor = as_backend(backend, workers, ray_address)  # a bad choice is refused before any work
+    now = _scenarios_now(spec, only)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest = _check_or_write_manifest(out_dir, spec)
@@ -223,9 +291,10 @@ def generate(out_dir: str | Path, spec: DatasetSpec, workers: int = 1, progress:
         stale.unlink()
     todo = _keep_whole_shards(out_dir, manifest)
     write_json_atomic(out_dir / MANIFEST, manifest)
-    entries = {(e["scenario"], e["seed"]): e for e in todo}
+    entries = {(e["scenario"], e["seed"]): e for e in todo if e["scenario"] in now}
     job = Job(_shard_in_worker, {"spec": spec}, resources=SHARD_RESOURCES, describe=describe_shard)
-    bar = Progress(len(manifest["shards"]), "generate", enabled=progress, initial=len(manifest["shards"]) - len(todo))
+    wanted = [e for e in manifest["shards"] if e["scenario"] in now]
+    bar = Progress(len(wanted), "generate", enabled=progress, initial=len(wanted) - len(entries))
     with executor:
         for shard, blob in bar.results(executor.run(job, list(entries))):
             entries[shard].update(write_shard(out_dir / entries[shard]["file"], blob))
@@ -233,6 +302,17 @@ def generate(out_dir: str | Path, spec: DatasetSpec, workers: int = 1, progress:
     bar.close()
     bar.raise_failures()
     return manifest
+
+
+def _scenarios_now(spec: DatasetSpec, only: Sequence[str] | None) -> set[str]:
+    names = [get_scenario(s).name for s in spec.scenarios]
+    if only is None:
+        return set(names)
+    picked = [get_scenario(s).name for s in only]
+    unknown = sorted(set(picked) - set(names))
+    if unknown:
+        raise ValueError(f"only {unknown}: not scenarios of this dataset; accepted: {names}")
+    return set(picked)
 
 
 def read_manifest(root: str | Path) -> dict:
@@ -289,6 +369,11 @@ class FrameDataset:
         for i, (k, _) in enumerate(self._index):
             out.setdefault(k, []).append(i)
         return [(self.files[k], rows) for k, rows in out.items()]
+
+    def step_of(self, i: int) -> int:
+        """The env step of frame ``i`` (its images left undecoded)."""
+        k, t = self._index[i]
+        return int(self._load(k)["step"][t])
 
     def _load_shard(self, k: int) -> dict[str, np.ndarray]:
         return self._shards[k].read()

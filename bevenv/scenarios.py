@@ -51,9 +51,11 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("Racetrack", "racetrack-v0", {"duration": 30}),
         Scenario("Exit", "exit-v0", {"duration": 20}),
         Scenario("UTurn", "u-turn-v0", {"duration": 15}),
-        # Generated road networks; the map seed comes from highway_config or reset options.
-        Scenario("Town", "bevenv.town.sim:TownSimEnv", {"duration": 60}),
-        # Held-out maps for evaluation: episode seed s drives on the s-th test-split map.
+        # Generated road networks: episode seed s drives on the s-th map of the split
+        # (bevenv.town.splits; modulo its size), unless highway_config or the reset options
+        # name a map_seed. Train on Town, tune on TownVal, report on TownTest.
+        Scenario("Town", "bevenv.town.sim:TownSimEnv", {"duration": 60, "map_split": "train"}),
+        Scenario("TownVal", "bevenv.town.sim:TownSimEnv", {"duration": 60, "map_split": "val"}),
         Scenario("TownTest", "bevenv.town.sim:TownSimEnv", {"duration": 60, "map_split": "test"}),
     )
 }

@@ -89,3 +89,62 @@ def test_splits_are_disjoint_and_bad_specs_refused():
         DatasetSpec(("Highway",), episodes=1, split="holdout")
     with pytest.raises(ValueError, match="Roundabout"):
         DatasetSpec(("Parking",), episodes=1)
+
+
+TINY = {"ego": "autopilot", "image_size": [32, 16]}
+
+
+def test_town_datasets_draw_disjoint_maps_from_their_own_split(tmp_path):
+    from bevenv.town.splits import split_of
+
+    scenario = {"train": "Town", "val": "TownVal", "test": "TownTest"}
+    made = {}
+    for split, name in scenario.items():
+        spec = DatasetSpec((name,), episodes=2, split=split, max_steps=2, env_options=TINY)
+        manifest = generate(tmp_path / split, spec, progress=False)
+        made[split] = manifest["shards"]
+        assert all(split_of(e["map_seed"]) == split for e in manifest["shards"])
+        # the manifest names the map each episode ran on
+        shard_maps = [int(s.read(("map_seed",))["map_seed"]) for s in FrameDataset(tmp_path / split)._shards]
+        assert shard_maps == [e["map_seed"] for e in manifest["shards"]]
+    maps = {split: {e["map_seed"] for e in shards} for split, shards in made.items()}
+    seeds = {split: {e["seed"] for e in shards} for split, shards in made.items()}
+    assert all(len(m) == 2 for m in maps.values())  # a new map every episode
+    for a, b in (("train", "val"), ("val", "test"), ("train", "test")):
+        assert not maps[a] & maps[b] and not seeds[a] & seeds[b]
+    assert maps["train"] == {0, 1} and maps["val"] == {8, 18} and maps["test"] == {9, 19}
+
+
+@pytest.mark.parametrize("scenario, split, other", [("Town", "test", "train"), ("Town", "val", "train"),
+                                                     ("TownTest", "train", "test"), ("TownVal", "test", "val")])
+def test_a_dataset_refuses_town_maps_of_another_split(scenario, split, other):
+    with pytest.raises(ValueError, match=f"a {split} dataset may not hold {scenario}: .* of the {other} split"):
+        DatasetSpec(("Roundabout", scenario), episodes=1, split=split)
+    # a fixed map seed of another split is refused too
+    with pytest.raises(ValueError, match="map 19 of the test split"):
+        DatasetSpec(("Town",), episodes=1, env_options={"highway_config": {"map_seed": 19}})
+
+
+def test_per_scenario_counts_and_only_some_scenarios_now(tmp_path):
+    spec = DatasetSpec(("Roundabout", "Town"), episodes=(1, 2), max_steps=2, env_options=TINY)
+    assert spec.shards() == [("Roundabout", 0), ("Town", 0), ("Town", 1)]
+    generate(tmp_path, spec, progress=False, only=["Roundabout"])
+    assert sorted(p.name for p in tmp_path.glob("*.npz")) == ["Roundabout-00000000.npz"]
+    manifest = generate(tmp_path, spec, progress=False)  # the rest, same manifest
+    assert sorted(p.name for p in tmp_path.glob("*.npz")) == sorted(e["file"] for e in manifest["shards"])
+    assert json.loads((tmp_path / "manifest.json").read_text())["spec"]["episodes"] == [1, 2]
+    with pytest.raises(ValueError, match="not scenarios of this dataset"):
+        generate(tmp_path, spec, progress=False, only=["Intersection"])
+    for bad in ((1,), (1, 0)):
+        with pytest.raises(ValueError, match="episodes"):
+            DatasetSpec(("Roundabout", "Town"), episodes=bad)
+
+
+def test_a_resume_refuses_shards_made_on_other_maps(tmp_path):
+    spec = DatasetSpec(("Town",), episodes=1, max_steps=2, env_options=TINY)
+    generate(tmp_path, spec, progress=False)
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    manifest["shards"][0].pop("map_seed")  # as written before Town drew its maps from the split
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="other maps"):
+        generate(tmp_path, spec, progress=False)

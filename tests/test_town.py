@@ -266,16 +266,28 @@ def test_gallery_draws_a_contact_sheet(tmp_path):
     assert (np.abs(tile.astype(int) - palette.GRASS).max(axis=-1) > 10).mean() > 0.05  # roads are drawn
 
 
-def test_town_test_scenario_sweeps_the_test_maps():
+@pytest.mark.parametrize("scenario, split", [("Town", "train"), ("TownVal", "val"), ("TownTest", "test")])
+def test_town_scenarios_sweep_their_split_by_episode_seed(scenario, split):
     import gymnasium as gym
 
     from bevenv.town.splits import map_seeds, split_of
 
-    env = gym.make("bevenv/TownTest-v0", image_size=(64, 32))
+    env = gym.make(f"bevenv/{scenario}-v0", image_size=(64, 32))
     drawn = []
     for seed in (0, 1, 0):
         env.reset(seed=seed)
         drawn.append(env.unwrapped.simulator.town_map.map_seed)
-    assert drawn == [map_seeds("test")[0], map_seeds("test")[1], map_seeds("test")[0]]
-    assert all(split_of(s) == "test" for s in drawn)
+    assert drawn == [map_seeds(split)[0], map_seeds(split)[1], map_seeds(split)[0]]
+    assert all(split_of(s) == split for s in drawn)
     env.close()
+
+
+def test_episode_map_seed_precedence():
+    from bevenv.town.sim import episode_map_seed
+
+    assert episode_map_seed(None, None, 5) == 0  # no split, no seed: map 0
+    assert episode_map_seed(None, "train", 9) == 11 and episode_map_seed(None, "val", 2) == 28  # the split's k-th map
+    assert episode_map_seed(None, "test", 1_000) == 9 and episode_map_seed(None, "test", 2_000_001) == 19  # modulo its size
+    assert episode_map_seed(None, "val", None) == 8  # an unseeded reset: the split's first map
+    assert episode_map_seed(39, "val", 2) == 39  # a configured map seed wins over the split
+    assert episode_map_seed(39, "val", 2, option_seed=7) == 7  # and a reset option over both

@@ -88,24 +88,28 @@ def _pad_maps(maps, max_elements: int, num_points: int) -> dict[str, np.ndarray]
 
 def episode_features(perception: MapPerception, frames: FrameDataset, indices: list[int],
                      spec: FeatureSpec) -> dict[str, np.ndarray]:
-    """Run the map model over one episode's frames (dataset indices, in order)."""
-    shard = [frames[i] for i in indices]
-    steps = np.array([f["step"] for f in shard])
+    """Run the map model over one episode's frames (dataset indices, in order). Frames are
+    decoded one at a time, as the model reaches them: the episode's images are never held."""
+    steps = np.array([frames.step_of(i) for i in indices])
     keep = sample_steps(steps, spec.sample_stride)
     wanted = set(keep.tolist())
     perception.reset()
     bevs, maps = [], []
     run_every_frame = perception.cfg.temporal_model
-    for j, frame in enumerate(shard):
+    num_points = None
+    for j, i in enumerate(indices):
         if not run_every_frame and j not in wanted:
             continue
+        frame = frames[i]
+        num_points = frame["map_points"].shape[1]
         cams = CameraFrame(images=frame["images"], intrinsics=frame["intrinsics"], cam_to_ego=frame["cam_to_ego"],
                            names=tuple(str(k) for k in range(len(frame["intrinsics"]))))
         bev = perception.encode(cams, frame["ego_pose"])
         if j in wanted:
             bevs.append(bev.astype(np.float16))
             maps.append(perception.decode(bev))
-    num_points = shard[0]["map_points"].shape[1]
+    if num_points is None:  # no frame run: an episode too short to sample
+        num_points = frames[indices[0]]["map_points"].shape[1]
     out = {"frame": keep.astype(np.int64), "step": steps[keep].astype(np.int64),
            "bev": np.stack(bevs) if bevs else np.zeros((0, perception.cfg.channels, perception.cfg.bev_h,
                                                        perception.cfg.bev_w), np.float16)}

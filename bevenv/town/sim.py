@@ -1,9 +1,10 @@
 """``TownSimEnv``: highway-env traffic on a generated Town map (the simulator behind
 bevenv/Town-v0).
 
-The map seed and the traffic seed are separate. The map comes from ``config["map_seed"]``,
-or from ``reset(options={"map_seed": k})`` for that episode; it is regenerated only when
-the seed changes. ``reset(seed=...)`` seeds the traffic: which vehicles, where, with which
+The map seed and the traffic seed are separate. The map comes from
+``reset(options={"map_seed": k})`` for that episode, else from ``config["map_seed"]`` for
+every episode, else from ``config["map_split"]`` by episode seed (:func:`episode_map_seed`);
+it is regenerated only when the seed changes. ``reset(seed=...)`` seeds the traffic: which vehicles, where, with which
 routes and temperaments, and the ego's start and route.
 
 Traffic keeps a steady density for the whole episode: the map starts populated (vehicles
@@ -33,6 +34,20 @@ APPROACH_CLEAR = 15.0  # m before a junction where the initial traffic is not pl
 _RESET_OPTIONS = ("map_seed", "config")
 
 
+def episode_map_seed(config_seed: int | None, split: str | None, episode_seed: int | None,
+                     option_seed: int | None = None) -> int:
+    """The map an episode drives on: the reset option, else the configured map seed, else
+    the split's map of the episode seed (its first map when the reset is unseeded), else 0."""
+    if option_seed is not None:
+        return option_seed
+    if config_seed is not None:
+        return config_seed
+    if split is None:
+        return 0
+    seeds = map_seeds(split)
+    return seeds[0 if episode_seed is None else episode_seed % len(seeds)]
+
+
 class TownSimEnv(AbstractEnv):
     @classmethod
     def default_config(cls) -> dict:
@@ -41,9 +56,9 @@ class TownSimEnv(AbstractEnv):
             "observation": {"type": "Kinematics", "absolute": True, "vehicles_count": 15,
                             "features_range": {"x": [-600, 600], "y": [-600, 600], "vx": [-20, 20], "vy": [-20, 20]}},
             "action": {"type": "DiscreteMetaAction", "longitudinal": True, "lateral": True, "target_speeds": [0, 4, 8, 12, 16]},
-            "map_seed": 0,
-            # "train" / "val" / "test": every reset(seed=s) drives on map map_seeds(split)[s],
-            # so an evaluation over episode seeds sweeps that split's maps.
+            "map_seed": None,  # a fixed map for every episode (None: drawn from map_split, else map 0)
+            # "train" / "val" / "test": every reset(seed=s) drives on map map_seeds(split)[s % size],
+            # so a dataset or an evaluation over episode seeds sweeps that split's maps.
             "map_split": None,
             "town": {},  # TownConfig fields: what maps may contain
             "duration": 60,  # s
@@ -71,14 +86,12 @@ class TownSimEnv(AbstractEnv):
         unknown = sorted(set(options or {}) - set(_RESET_OPTIONS))
         if unknown:
             raise ValueError(f"unknown reset option(s) {unknown}; accepted: {list(_RESET_OPTIONS)}")
-        self._episode_map_seed = (options or {}).get("map_seed", None)
-        if self._episode_map_seed is None and self.config["map_split"] is not None and seed is not None:
-            seeds = map_seeds(self.config["map_split"])
-            self._episode_map_seed = int(seeds[seed % len(seeds)])
+        self._episode_map_seed = episode_map_seed(self.config["map_seed"], self.config["map_split"], seed,
+                                                  (options or {}).get("map_seed", None))
         return super().reset(seed=seed, options=options)
 
     def _reset(self) -> None:
-        map_seed = self.config["map_seed"] if self._episode_map_seed is None else self._episode_map_seed
+        map_seed = self._episode_map_seed
         town_config = TownConfig.from_dict(self.config["town"])
         if getattr(self, "_town", None) is None or (self._town.map_seed, self._town_config) != (map_seed, town_config):
             self._town = generate_network(map_seed, town_config)
