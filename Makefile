@@ -39,11 +39,16 @@ test: setup $(VENV)/.ray
 
 MAP_MODELS := maptr maptrv2 maptrv2-cl streammapnet
 
-# The prediction datasets (each command resumes, so a second run costs nothing).
+# The prediction datasets (each command resumes, so a second run costs nothing): episodes
+# per scenario, 200 steps; Town draws a new map of the dataset's split every episode
+# (docs/prediction.md, "Data": ~21,000 training samples over 200 Town maps).
+PRED_DATA := $(BEVENV) generate --steps 200 --stride 1 --workers 2
 data/pred_test/manifest.json: | setup
-	$(BEVENV) generate --scenarios Roundabout,Intersection,TownTest --episodes 8 --split test --steps 100 --stride 1 --out data/pred_test
+	$(PRED_DATA) --scenarios Roundabout,Intersection,TownTest --episodes 14,20,24 --split test --out data/pred_test
+data/pred_val/manifest.json: | setup
+	$(PRED_DATA) --scenarios Roundabout,Intersection,TownVal --episodes 6,8,12 --split val --out data/pred_val
 data/pred_train/manifest.json: | setup
-	$(BEVENV) generate --scenarios Roundabout,Intersection,Town --episodes 30 --split train --steps 100 --stride 1 --out data/pred_train
+	$(PRED_DATA) --scenarios Roundabout,Intersection,Town --episodes 70,90,200 --split train --out data/pred_train
 
 # Every timing is a ratio measured side by side in one run, one torch thread per model:
 # encoder per stage (reference vs fast), the simulator (raw highway-env vs bevenv, 20/50/100
@@ -56,8 +61,8 @@ bench: setup data/pred_test/manifest.json
 	OMP_NUM_THREADS=1 $(BEVENV) bench-stack --map-checkpoints checkpoints/maptr.pt,checkpoints/maptrv2.pt,checkpoints/maptrv2-cl.pt,checkpoints/streammapnet.pt
 
 # The paper's table: every map model's features, then every run (about 1.5 h on 2 cores).
-table: setup data/pred_test/manifest.json data/pred_train/manifest.json
-	for m in $(MAP_MODELS); do $(BEVENV) cache-features --checkpoint checkpoints/$$m.pt --data data/pred_test,data/pred_train; done
+table: setup data/pred_test/manifest.json data/pred_val/manifest.json data/pred_train/manifest.json
+	for m in $(MAP_MODELS); do $(BEVENV) cache-features --checkpoint checkpoints/$$m.pt --data data/pred_test,data/pred_val,data/pred_train --workers 2; done
 	$(BEVENV) paper-table
 
 clean:

@@ -55,7 +55,8 @@ def test_frames_are_decoded_once_in_order_and_one_at_a_time(episode, name):
     out = episode_features(perception, counting, rows, FeatureSpec("unused.pt"))
     keep = sample_steps(np.array([frames.step_of(i) for i in rows]), 2)
     assert out["frame"].tolist() == keep.tolist() and len(out["bev"]) == len(keep) == 2
-    # temporal models encode every frame in order; single-frame ones only the sampled frames
-    expected = rows if cfg.temporal_model else [rows[j] for j in keep]
+    # temporal models encode every frame in order up to the last sample; single-frame ones only the samples
+    expected = rows[: keep[-1] + 1] if cfg.temporal_model else [rows[j] for j in keep]
+    assert len(rows) == 52 and keep.tolist() == [19, 21]
     assert counting.decoded == list(expected)
     assert counting.most_alive <= 2  # the frame being encoded (and the previous, until it is dropped)

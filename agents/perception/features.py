@@ -7,9 +7,9 @@ things feed every predictor setup (``baseline``, ``unc``, ``bev``) without runni
 map model again.
 
 The model runs exactly as it does in the environment loop (:class:`.runtime.MapPerception`):
-memory reset at the episode's start, and temporal configs encode *every* frame in order so
-their memory is what it would be at 10 Hz; single-frame configs encode only the sampled
-frames. One output shard per dataset shard, written atomically, so an interrupted run
+memory reset at the episode's start, and temporal configs encode *every* frame in order up
+to the last sampled one so their memory is what it would be at 10 Hz (the 3 s after it
+feed no sample); single-frame configs encode only the sampled frames. One output shard per dataset shard, written atomically, so an interrupted run
 resumes with the shards still missing. A manifest records the checkpoint and options, and a
 run with different ones into the same folder is refused. As for datasets
 (:mod:`bevenv.dataset`), the manifest records every shard's sha256 and size, readers check
@@ -97,7 +97,8 @@ def episode_features(perception: MapPerception, frames: FrameDataset, indices: l
     bevs, maps = [], []
     run_every_frame = perception.cfg.temporal_model
     num_points = None
-    for j, i in enumerate(indices):
+    last = int(keep[-1]) if len(keep) else -1
+    for j, i in enumerate(indices[: last + 1]):  # the frames after the last sample feed no memory
         if not run_every_frame and j not in wanted:
             continue
         frame = frames[i]
