@@ -7,9 +7,9 @@ things feed every predictor setup (``baseline``, ``unc``, ``bev``) without runni
 map model again.
 
 The model runs exactly as it does in the environment loop (:class:`.runtime.MapPerception`):
-memory reset at the episode's start, and temporal configs encode *every* frame in order so
-their memory is what it would be at 10 Hz; single-frame configs encode only the sampled
-frames. One output shard per dataset shard, written atomically, so an interrupted run
+memory reset at the episode's start, and temporal configs encode *every* frame in order up
+to the last sampled one so their memory is what it would be at 10 Hz (the 3 s after it
+feed no sample); single-frame configs encode only the sampled frames. One output shard per dataset shard, written atomically, so an interrupted run
 resumes with the shards still missing. A manifest records the checkpoint and options, and a
 run with different ones into the same folder is refused. As for datasets
 (:mod:`bevenv.dataset`), the manifest records every shard's sha256 and size, readers check
@@ -88,24 +88,29 @@ def _pad_maps(maps, max_elements: int, num_points: int) -> dict[str, np.ndarray]
 
 def episode_features(perception: MapPerception, frames: FrameDataset, indices: list[int],
                      spec: FeatureSpec) -> dict[str, np.ndarray]:
-    """Run the map model over one episode's frames (dataset indices, in order)."""
-    shard = [frames[i] for i in indices]
-    steps = np.array([f["step"] for f in shard])
+    """Run the map model over one episode's frames (dataset indices, in order). Frames are
+    decoded one at a time, as the model reaches them: the episode's images are never held."""
+    steps = np.array([frames.step_of(i) for i in indices])
     keep = sample_steps(steps, spec.sample_stride)
     wanted = set(keep.tolist())
     perception.reset()
     bevs, maps = [], []
     run_every_frame = perception.cfg.temporal_model
-    for j, frame in enumerate(shard):
+    num_points = None
+    last = int(keep[-1]) if len(keep) else -1
+    for j, i in enumerate(indices[: last + 1]):  # the frames after the last sample feed no memory
         if not run_every_frame and j not in wanted:
             continue
+        frame = frames[i]
+        num_points = frame["map_points"].shape[1]
         cams = CameraFrame(images=frame["images"], intrinsics=frame["intrinsics"], cam_to_ego=frame["cam_to_ego"],
                            names=tuple(str(k) for k in range(len(frame["intrinsics"]))))
         bev = perception.encode(cams, frame["ego_pose"])
         if j in wanted:
             bevs.append(bev.astype(np.float16))
             maps.append(perception.decode(bev))
-    num_points = shard[0]["map_points"].shape[1]
+    if num_points is None:  # no frame run: an episode too short to sample
+        num_points = frames[indices[0]]["map_points"].shape[1]
     out = {"frame": keep.astype(np.int64), "step": steps[keep].astype(np.int64),
            "bev": np.stack(bevs) if bevs else np.zeros((0, perception.cfg.channels, perception.cfg.bev_h,
                                                        perception.cfg.bev_w), np.float16)}
