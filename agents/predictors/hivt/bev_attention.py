@@ -1,20 +1,31 @@
-"""Strategy 1 of the paper: agent-BEV attention over ViT-style BEV patches.
+"""Strategy 1 of the paper: agent-BEV attention, over the ego-frame grid or each agent's own window.
 
-The BEV grid (C, H, W) is cut into (ph, pw)-cell patches, each flattened and linearly
-embedded, plus a learned position embedding: N = HW / (ph pw) tokens. Each agent's query
-is the token of the patch it stands in; it attends to every patch (M x N operations for M
-agents). The BEV is in the ego frame while HiVT reasons in each agent's frame, so the query
-also carries the agent's heading (cos, sin) and its offset inside the patch: without them
-the output could not be turned into the agent's frame. Agents outside the grid get zeros.
+``bev_frame="ego"`` (the paper's): the BEV grid (C, H, W) is cut into (ph, pw)-cell patches,
+each flattened and linearly embedded, plus a learned position embedding: N = HW / (ph pw)
+tokens. Each agent's query is the token of the patch it stands in; it attends to every
+patch (M x N operations for M agents). The BEV is in the ego frame while HiVT reasons in
+each agent's frame, so the query also carries the agent's heading (cos, sin) and its offset
+inside the patch: without them the output could not be turned into the agent's frame.
+
+``bev_frame="agent"``: each agent reads a window of ``bev_window`` cells centred on it and
+turned to its heading (rows along the heading from the front, columns from its left),
+sampled bilinearly from the grid with ``grid_sample``; the window is patched and embedded
+the same way, so a token's position embedding is a place in the agent's frame, and the
+query is the BEV feature under the agent. Everything it sees is then in its own frame, as
+HiVT's other encoders: rotating the scene and the BEV together changes nothing. Window
+cells outside the grid read zeros and patches wholly outside are masked.
+
+Agents outside the grid get zeros in both.
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from .config import HivtConfig
-from .embedding import AttentionBlock, FeatureEmbedding
+from .embedding import AttentionBlock, FeatureEmbedding, to_ego
 
 
 def patch_index(xy: torch.Tensor, cfg: HivtConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -36,32 +47,79 @@ def patch_index(xy: torch.Tensor, cfg: HivtConfig) -> tuple[torch.Tensor, torch.
     return (ir * n_cols + ic).long(), offset, inside
 
 
-class BevPatchEmbedding(nn.Module):
-    """(B, C, H, W) -> (B, N, D) patch tokens with position embeddings."""
+def patchify(grid: torch.Tensor, patch: tuple[int, int]) -> torch.Tensor:
+    """(..., C, H, W) -> (..., P, C ph pw): row-major patches, each flattened channel-first."""
+    *lead, c, h, w = grid.shape
+    ph, pw = patch
+    x = grid.reshape(*lead, c, h // ph, ph, w // pw, pw)
+    x = x.permute(*range(len(lead)), -4, -2, -5, -3, -1)
+    return x.reshape(*lead, (h // ph) * (w // pw), c * ph * pw)
 
-    def __init__(self, cfg: HivtConfig):
+
+def window_points(now_xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, cfg: HivtConfig) -> torch.Tensor:
+    """(B, N, Hw, Ww, 2) ego-frame centres of each agent's window cells.
+
+    Cell (r, c) lies ``(Hw/2 - r - 1/2)`` cells ahead of the agent and ``(Ww/2 - c - 1/2)``
+    cells to its left; cells have the grid's size (rows: its y size, columns: its x size).
+    """
+    rows, cols = cfg.bev_window
+    cell_x = (cfg.x_range[1] - cfg.x_range[0]) / cfg.bev_size[1]
+    cell_y = (cfg.y_range[1] - cfg.y_range[0]) / cfg.bev_size[0]
+    ahead = (rows / 2 - torch.arange(rows, dtype=now_xy.dtype) - 0.5) * cell_y
+    left = (cols / 2 - torch.arange(cols, dtype=now_xy.dtype) - 0.5) * cell_x
+    local = torch.stack(torch.meshgrid(ahead, left, indexing="ij"), -1)  # (Hw, Ww, 2), agent frame
+    c, s = cos[:, :, None, None], sin[:, :, None, None]
+    return to_ego(local, c, s) + now_xy[:, :, None, None, :]
+
+
+def grid_coords(xy: torch.Tensor, cfg: HivtConfig) -> torch.Tensor:
+    """(..., 2) ego-frame points -> ``grid_sample`` coordinates (align_corners=False): -1 and
+    +1 are the grid's outer edges, x along columns (left to right), y along rows (front to back)."""
+    (x0, x1), (y0, y1) = cfg.x_range, cfg.y_range
+    return torch.stack([2 * (xy[..., 0] - x0) / (x1 - x0) - 1, 2 * (y1 - xy[..., 1]) / (y1 - y0) - 1], -1)
+
+
+def sample_windows(bev: torch.Tensor, now_xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,
+                   cfg: HivtConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """bev (B, C, H, W) -> each agent's window (B, N, C, Hw, Ww) and which of its cells lie
+    inside the grid (B, N, Hw, Ww)."""
+    b, n = now_xy.shape[:2]
+    rows, cols = cfg.bev_window
+    where = grid_coords(window_points(now_xy, cos, sin, cfg), cfg)  # (B, N, Hw, Ww, 2)
+    out = F.grid_sample(bev, where.reshape(b, n * rows, cols, 2), align_corners=False)  # bilinear, zeros outside: (B, C, N Hw, Ww)
+    windows = out.view(b, -1, n, rows, cols).permute(0, 2, 1, 3, 4)
+    return windows, (where.abs() < 1).all(-1)
+
+
+class BevPatchEmbedding(nn.Module):
+    """(..., C, H, W) -> (..., P, D) patch tokens with position embeddings."""
+
+    def __init__(self, cfg: HivtConfig, num_patches: int):
         super().__init__()
         self.patch = cfg.patch
         self.proj = nn.Linear(cfg.bev_channels * cfg.patch[0] * cfg.patch[1], cfg.embed_dim)
-        self.position = nn.Parameter(torch.randn(1, cfg.num_patches, cfg.embed_dim) * 0.02)
+        self.position = nn.Parameter(torch.randn(1, num_patches, cfg.embed_dim) * 0.02)  # broadcasts over (B[, N])
         self.norm = nn.LayerNorm(cfg.embed_dim)
 
-    def forward(self, bev: torch.Tensor) -> torch.Tensor:
-        b, c, h, w = bev.shape
-        ph, pw = self.patch
-        patches = bev.view(b, c, h // ph, ph, w // pw, pw).permute(0, 2, 4, 1, 3, 5).reshape(b, -1, c * ph * pw)
-        return self.norm(self.proj(patches)) + self.position
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        return self.norm(self.proj(patchify(grid, self.patch))) + self.position
+
+
+def _blocks(cfg: HivtConfig) -> nn.ModuleList:
+    head_dim = cfg.embed_dim // cfg.bev_heads
+    return nn.ModuleList([AttentionBlock(cfg.embed_dim, cfg.bev_heads, cfg.dropout, cfg.bev_mlp_dim, head_dim)
+                          for _ in range(cfg.bev_depth)])
 
 
 class AgentBevAttention(nn.Module):
+    """``bev_frame="ego"``: queries over the patches of the whole ego-frame grid."""
+
     def __init__(self, cfg: HivtConfig):
         super().__init__()
         self.cfg = cfg
-        self.patches = BevPatchEmbedding(cfg)
+        self.patches = BevPatchEmbedding(cfg, cfg.num_patches)
         self.pose = FeatureEmbedding(4, cfg.embed_dim)  # cos, sin of heading; offset inside the patch
-        head_dim = cfg.embed_dim // cfg.bev_heads
-        self.blocks = nn.ModuleList([AttentionBlock(cfg.embed_dim, cfg.bev_heads, cfg.dropout, cfg.bev_mlp_dim, head_dim)
-                                     for _ in range(cfg.bev_depth)])
+        self.blocks = _blocks(cfg)
 
     def forward(self, bev: torch.Tensor, now_xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
         """bev (B, C, H, W); agents' positions (B, N, 2) and heading now -> (B, N, D)."""
@@ -73,3 +131,30 @@ class AgentBevAttention(nn.Module):
         for block in self.blocks:
             query = block(query, tokens, everywhere)
         return query * inside[..., None]
+
+
+class AgentFrameBevAttention(nn.Module):
+    """``bev_frame="agent"``: each agent's query over the patches of its own window."""
+
+    def __init__(self, cfg: HivtConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.patches = BevPatchEmbedding(cfg, cfg.num_window_patches)
+        self.here = nn.Sequential(nn.Linear(cfg.bev_channels, cfg.embed_dim), nn.LayerNorm(cfg.embed_dim))
+        self.blocks = _blocks(cfg)
+
+    def forward(self, bev: torch.Tensor, now_xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+        """bev (B, C, H, W); agents' positions (B, N, 2) and heading now -> (B, N, D)."""
+        windows, cells_inside = sample_windows(bev, now_xy, cos, sin, self.cfg)
+        tokens = self.patches(windows)  # (B, N, P, D): per-agent keys
+        seen = patchify(cells_inside[:, :, None].float(), self.cfg.patch).amax(-1) > 0  # (B, N, P)
+        here = grid_coords(now_xy, self.cfg)
+        query = self.here(F.grid_sample(bev, here[:, :, None], align_corners=False)[..., 0].transpose(1, 2))
+        for block in self.blocks:
+            query = block(query, tokens, seen)
+        return query * (here.abs() < 1).all(-1)[..., None]
+
+
+def agent_bev_attention(cfg: HivtConfig) -> nn.Module:
+    """The agent-BEV attention of ``cfg.bev_frame``."""
+    return AgentFrameBevAttention(cfg) if cfg.bev_frame == "agent" else AgentBevAttention(cfg)

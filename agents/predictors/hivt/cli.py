@@ -11,7 +11,7 @@ from bevenv.argtypes import seed as seed_arg
 
 from ..densetnt.cli import add_train_arguments as add_densetnt_arguments
 from ..densetnt.config import SETUPS as DENSETNT_SETUPS
-from .config import SETUPS
+from .config import BEV_FRAMES, SETUPS
 
 
 def with_bev_grid(cfg, samples):
@@ -49,7 +49,7 @@ def _cmd_train(args) -> int:
 
     features = None if args.setup == "gt-map" else args.features
     samples = load_samples(args.data, features, args.setup, progress=not args.quiet)
-    cfg = HivtConfig(setup=args.setup, embed_dim=args.embed_dim, patch=tuple(args.patch))
+    cfg = HivtConfig(setup=args.setup, embed_dim=args.embed_dim, patch=tuple(args.patch), bev_frame=args.bev_frame)
     if args.setup == "bev":
         cfg = with_bev_grid(cfg, samples)
     return train_and_export(args, cfg, samples, features, train_predictor, export)
@@ -80,6 +80,8 @@ def add_commands(sub) -> None:
     tr.add_argument("--weight-decay", type=float, default=1e-4)
     tr.add_argument("--embed-dim", type=int, default=64)
     tr.add_argument("--patch", type=int, nargs=2, default=(6, 3), metavar=("ROWS", "COLS"), help="bev setup: BEV cells per patch")
+    tr.add_argument("--bev-frame", choices=BEV_FRAMES, default="ego",
+                    help="bev setup: attend over patches of the ego-frame grid, or of a window turned to each agent's heading")
     tr.add_argument("--seed", type=seed_arg, default=0)
     tr.add_argument("--threads", type=int, default=1)
     tr.add_argument("--max-minutes", type=float, default=None)

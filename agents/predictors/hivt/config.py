@@ -6,7 +6,8 @@ setup       what the agent-map part of the local encoder sees
 gt-map      the privileged GT vector map (lane segments; an upper bound)
 baseline    the map model's decoded vector map
 unc         the decoded map plus each vertex's Laplace scale as lane features
-bev         no vector map: agent-BEV attention over ViT-style BEV patches
+bev         no vector map: agent-BEV attention over ViT-style BEV patches (``bev_frame``:
+            of the ego-frame grid, or of a window turned to each agent's heading)
 ==========  ==================================================================
 
 The small default (embedding 64, one layer per stage) trains on a 2-core CPU; the paper's
@@ -23,6 +24,7 @@ from dataclasses import dataclass
 from ..dict_config import DictConfig
 
 SETUPS = ("gt-map", "baseline", "unc", "bev")
+BEV_FRAMES = ("ego", "agent")
 MAP_SETUPS = ("gt-map", "baseline", "unc")  # the ones that read a vector map
 NUM_MAP_CLASSES = 4  # bevenv.types.MapClass
 
@@ -61,15 +63,19 @@ class HivtConfig(BevAttentionFields, DictConfig):
     global_layers: int = 1
     lane_points: int = 10  # each map element resampled to this many vertices (lane_points - 1 segments)
     lane_neighbors: int = 48  # the nearest lane segments (within local_radius) each agent attends to
+    bev_frame: str = "ego"  # "ego": patches of the ego-frame grid; "agent": each agent's own window (bev_attention.py)
+    bev_window: tuple[int, int] = (36, 18)  # bev_frame="agent": window cells along the heading, across it
 
     def __post_init__(self):
         if self.setup not in SETUPS:
             raise ValueError(f"setup must be one of {list(SETUPS)}, got {self.setup!r}")
         if self.embed_dim % self.heads or self.embed_dim % self.bev_heads:
             raise ValueError(f"embed_dim {self.embed_dim} must be divisible by heads ({self.heads}, {self.bev_heads})")
-        rows, cols = self.bev_size
-        if rows % self.patch[0] or cols % self.patch[1]:
-            raise ValueError(f"patch {self.patch} must tile the BEV grid {self.bev_size} (rows, columns)")
+        if self.bev_frame not in BEV_FRAMES:
+            raise ValueError(f"bev_frame must be one of {list(BEV_FRAMES)}, got {self.bev_frame!r}")
+        tiled, what = (self.bev_window, "the agent's BEV window") if self.bev_frame == "agent" else (self.bev_size, "the BEV grid")
+        if tiled[0] % self.patch[0] or tiled[1] % self.patch[1]:
+            raise ValueError(f"patch {self.patch} must tile {what} {tiled} (rows, columns)")
         if self.lane_points < 2:
             raise ValueError(f"lane_points must be >= 2, got {self.lane_points}")
 
@@ -89,3 +95,7 @@ class HivtConfig(BevAttentionFields, DictConfig):
     @property
     def num_patches(self) -> int:
         return (self.bev_size[0] // self.patch[0]) * (self.bev_size[1] // self.patch[1])
+
+    @property
+    def num_window_patches(self) -> int:
+        return (self.bev_window[0] // self.patch[0]) * (self.bev_window[1] // self.patch[1])

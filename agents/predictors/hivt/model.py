@@ -14,7 +14,7 @@ import torch.nn as nn
 
 from bevenv.types import FUTURE_STEPS, HISTORY_STEPS, NUM_MODES
 
-from .bev_attention import AgentBevAttention
+from .bev_attention import agent_bev_attention
 from .config import HivtConfig
 from .decoder import MultimodalDecoder
 from .embedding import to_ego, to_local
@@ -30,7 +30,7 @@ class HivtModel(nn.Module):
         self.agent_agent = AgentAgentEncoder(cfg)
         self.temporal = TemporalEncoder(cfg, HISTORY_STEPS)
         if cfg.uses_bev:
-            self.agent_bev = AgentBevAttention(cfg)
+            self.agent_bev = agent_bev_attention(cfg)
             self.fuse_bev = nn.Linear(2 * cfg.embed_dim, cfg.embed_dim)
         else:
             self.agent_lane = AgentLaneEncoder(cfg)
