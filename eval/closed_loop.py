@@ -46,6 +46,7 @@ from .provenance import component_fingerprint, producer, refuse_or_drop_stale
 from .runner import (EPISODE_RESOURCES, RESULTS_FILE, _rewrite, append_records, check_run, check_stack, checkpoint_files,
                      describe_episode, load_perception, read_records, resolve_named, resolve_map_source, resolve_predictors,
                      stack_label)
+from .stats import PairedDifference, paired_difference  # noqa: F401  (closed_loop.paired_difference, as documented)
 from .summary import CI_METHOD, _json_value, mean_ci95, write_rows_csv
 
 NO_PREDICTOR = "none"  # the planner drives without forecasts (a control: what forecasts buy)
@@ -373,39 +374,6 @@ def summarize_closed_loop(records: list[dict]) -> list[ClosedLoopRow]:
             mean, ci = mean_ci95(r["timings_ms"][stage] for r in group if stage in r["timings_ms"])
             rows.append(ClosedLoopRow(*key, stage + "_ms", mean, ci, len(group)))
     return rows
-
-
-@dataclass(frozen=True)
-class PairedDifference:
-    """``a - b`` of a metric over the seeds both rows ran (per-seed differences as units)."""
-
-    metric: str
-    mean: float
-    ci95: float  # half-width, Student-t over the paired differences; NaN under two pairs
-    n_pairs: int
-
-
-def paired_difference(records: list[dict], metric: str, a: Mapping[str, str], b: Mapping[str, str],
-                      scenarios: Sequence[str] | None = None) -> PairedDifference:
-    """Mean and 95% interval of ``metric(a) - metric(b)`` paired by (scenario, seed).
-
-    ``a`` and ``b`` select rows by record fields (``{"planner": "pdm", "predictor":
-    "lane_following"}``); episodes missing from either side (or with a NaN metric) are left
-    out. Pooling scenarios pairs within each scenario.
-    """
-    def side(select):
-        out = {}
-        for r in records:
-            if all(r.get(k) == v for k, v in select.items()) and (scenarios is None or r["scenario"] in scenarios):
-                value = r["metrics"].get(metric)
-                if value is not None and not (isinstance(value, float) and math.isnan(value)):
-                    out[(r["scenario"], r["seed"])] = float(value)
-        return out
-
-    left, right = side(a), side(b)
-    diffs = [left[k] - right[k] for k in sorted(set(left) & set(right))]
-    mean, ci = mean_ci95(diffs)
-    return PairedDifference(metric, mean, ci, len(diffs))
 
 
 def _cell(row: ClosedLoopRow | None, digits: int = 2) -> str:
