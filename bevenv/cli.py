@@ -8,6 +8,7 @@ from pathlib import Path
 
 from .argtypes import comma_list, count_list, image_size, seed, seed_list
 from .eval.backend import TasksFailed, add_backend_arguments
+from .eval.prediction_table import add_paper_table_arguments
 from .scenarios import SCENARIOS
 
 
@@ -104,18 +105,9 @@ def _cmd_bench_loop(args) -> int:
 
 
 def _cmd_paper_table(args) -> int:
-    from .eval.prediction_table import TablePlan, build, command_line, format_table, run_reference, write_markdown
+    from .eval.prediction_table import run_paper_table_command
 
-    plan = TablePlan(train=args.train, test=args.test, configs=tuple(args.configs), setups=tuple(args.setups),
-                     seeds=args.seeds, headline=tuple(args.headline), steps=args.steps, max_minutes=args.max_minutes,
-                     out=args.out, threads=args.threads)
-    reference = run_reference(plan, progress=not args.quiet)
-    results = build(plan, progress=not args.quiet, train=not args.report, workers=args.workers, backend=args.backend,
-                    ray_address=args.ray_address)
-    print(format_table(results, reference, "all"))
-    if args.doc:
-        print(f"table written to {write_markdown(results, reference, plan, args.doc, command_line())}")
-    return 0
+    return run_paper_table_command(args)
 
 
 def _cmd_generate(args) -> int:
@@ -259,23 +251,8 @@ def build_parser() -> argparse.ArgumentParser:
     loop.add_argument("--out", default="runs/bench_loop.json")
     loop.set_defaults(func=_cmd_bench_loop)
 
-    table = sub.add_parser("paper-table", help="the paper's table: train and score every map model x map setup (resumable)")
-    table.add_argument("--train", default="data/pred_train", help="prediction training split (with features/<config>/)")
-    table.add_argument("--test", default="data/pred_test", help="held-out split (with features/<config>/)")
-    table.add_argument("--configs", type=comma_list, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"])
-    table.add_argument("--setups", type=comma_list, default=["gt-map", "baseline", "unc", "bev"])
-    table.add_argument("--seeds", type=int, default=3, help="training seeds for the --headline configs' rows")
-    table.add_argument("--headline", type=comma_list, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"],
-                       help="configs whose rows get --seeds seeds (the others get one)")
-    table.add_argument("--steps", type=int, default=1000, help="training steps (batch 16) per run: equal for every row")
-    table.add_argument("--max-minutes", type=float, default=10.0, help="CPU minutes per training run at most")
-    table.add_argument("--threads", type=int, default=1)
-    table.add_argument("--out", default="runs/paper_table")
-    table.add_argument("--doc", default="docs/prediction_table.md", help="write the markdown table here")
-    table.add_argument("--report", action="store_true", help="train nothing: the table of the runs finished so far")
-    table.add_argument("--quiet", action="store_true")
-    table.add_argument("--workers", type=int, default=1, help="training runs at once (each of --threads threads)")
-    add_backend_arguments(table)
+    table = sub.add_parser("paper-table", help="the paper's table: train to convergence and score every row, with paired intervals (resumable)")
+    add_paper_table_arguments(table)
     table.set_defaults(func=_cmd_paper_table)
 
     video = sub.add_parser("video", help="an mp4 of one closed-loop episode: cameras, forecasts and the chosen plan")

@@ -1,4 +1,4 @@
-"""Figures a person would rather look at than read: forecasts over the top-down map."""
+"""Figures a person would rather look at than read: forecasts over the top-down map, the learning curve."""
 
 from __future__ import annotations
 
@@ -57,3 +57,12 @@ def forecast_figure(scenario: str, predictors: Mapping[str, Predictor], out_path
     out_path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out_path), figure[..., ::-1])
     return out_path
+
+
+def learning_curve_figure(points: Mapping[str, list], out_path: str | Path, map_model: str) -> Path:
+    """Test minFDE_6 against training samples, a line per row (``prediction_report.curve_points``)."""
+    from .plot import line_plot, save_rgb
+
+    series = {row: ([n for _, n, _ in pts], [m.value for _, _, m in pts]) for row, pts in points.items()}
+    img = line_plot(series, f"learning curve ({map_model} for the map-model rows)", "training samples", "test minFDE_6 (m)")
+    return save_rgb(img, out_path)

@@ -1,65 +1,156 @@
-"""The paper's prediction table, in simulation: every map model x every map setup.
+"""The paper's prediction table, in simulation: every map model x every row, trained to convergence.
 
-For each (map-model config, setup, seed) the HiVT-style predictor is trained on the
-prediction training split (``bevenv train-predictor``'s code path) and scored on the
-held-out split, on exactly the same frames and agents as the training-free rows (constant
-velocity, and lane following on the GT map). Runs live in ``<out>/<config>/<setup>/seed<k>/``
-with their ``checkpoint.pt`` and ``scores.json``; a run with scores is not redone, so an
-interrupted build resumes, and several processes may build disjoint ``--configs`` at once.
+A *row* is a predictor setup (:data:`ROWS`): ``none`` (history only), ``gt-map`` (the
+privileged map), and per map model ``baseline``, ``unc``, ``bev`` and ``bev-agent`` (``bev``
+over windows in each agent's frame). Each (map model, row, seed) *run* trains the HiVT-style
+predictor on the training split with the convergence rule of ``train-predictor`` (until the
+validation minFDE_6 stops improving; the best checkpoint by validation, never by test) and
+scores it on the held-out split, on exactly the same frames and agents as the training-free
+references (constant velocity, lane following on the GT map). The learning curve adds runs
+on nested fractions of the training episodes (the same episodes for every row).
 
-The table reports minADE_6 / minFDE_6 / MR_6 (mean over agents; mean +/- std over seeds
-where there are several) with the % change against ``baseline`` of the same map model, for
-the ``all`` and ``ego`` protocols, and minFDE_6 per scenario.
+Scores are kept per test episode (sums of each per-agent metric and the agent count, per
+protocol), so every comparison can carry a paired bootstrap interval over episodes and seeds
+(:mod:`bevenv.eval.stats`; the tables: :mod:`bevenv.eval.prediction_report`).
+
+Runs live in ``<out>/<map model or no-map-model>/<row>/seed<k>/`` (learning-curve runs under
+``<out>/curve/<fraction>/``) with their checkpoints, ``producer.json`` and ``scores.json``.
+A run with scores is not redone, so an interrupted build resumes; parallel builders claim
+runs by a lock file. Every record names what produced it (the predictor code, the data and
+feature manifests, the training options: :func:`run_producer`); a folder holding another
+producer's run is refused, naming what changed, unless ``overwrite`` retrains it.
 """
 
 from __future__ import annotations
 
+import inspect
 import json
+import math
 import os
 import shlex
+import shutil
 import sys
 from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
+from fractions import Fraction
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from tqdm import tqdm
 
+from ..atomic import write_json_atomic
 from ..predictor import Predictor, make_predictor, validate_forecast
 from .backend import Backend, Job, Progress, Resources, as_backend
 from .forecasting import PROTOCOLS
 from .metrics import open_loop_metrics
+from .provenance import component_fingerprint, differences, file_sha256, producer
 
 METRICS = ("minADE_6", "minFDE_6", "MR_6")
-PAPER_ANCHOR = {"baseline": (0.4234, 0.8900, 0.0955), "bev": (0.3617, 0.7401, 0.0720)}  # nuScenes, HiVT + MapTR
-SCENARIO_LABELS = {"TownTest": "Town"}
-PREREQUISITES = (
-    "bevenv generate --scenarios Roundabout,Intersection,Town --episodes 30 --split train --steps 100 --stride 1 --out data/pred_train",
-    "bevenv generate --scenarios Roundabout,Intersection,TownTest --episodes 8 --split test --steps 100 --stride 1 --out data/pred_test",
-    "for m in maptr maptrv2 maptrv2-cl streammapnet; do bevenv cache-features --checkpoint checkpoints/$m.pt --data data/pred_test,data/pred_train; done",
-)
+SCENARIO_LABELS = {"TownTest": "Town", "TownVal": "Town"}
+ALL_SCENARIOS = "all scenarios"
+REFERENCES = ("constant_velocity", "lane_following")  # training-free, scored with the GT map
+NO_MAP_MODEL = "no-map-model"  # the folder of the rows that read no map model's output
 
 
-def _write_json(path: Path, obj) -> None:
-    """Atomically (several table builders may share a folder)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+@dataclass(frozen=True)
+class Row:
+    """A table row: the predictor's setup and the config fields it changes."""
+
+    name: str
+    setup: str
+    overrides: tuple[tuple[str, object], ...] = ()
+
+    @property
+    def needs_map_model(self) -> bool:
+        return self.setup not in ("none", "gt-map")
 
 
+ROWS = {r.name: r for r in (Row("gt-map", "gt-map"), Row("none", "none"), Row("baseline", "baseline"), Row("bev", "bev"),
+                            Row("unc", "unc"), Row("bev-agent", "bev", (("bev_frame", "agent"),)))}  # training priority
+CURVE_ROWS = ("gt-map", "baseline", "bev")
+CURVE_FRACTIONS = (1 / 16, 1 / 4, 1 / 2)  # and 1: the table's own runs
+
+
+def check_rows(names) -> tuple[str, ...]:
+    unknown = [n for n in names if n not in ROWS]
+    if unknown:
+        raise ValueError(f"unknown table rows {unknown}; accepted: {list(ROWS)}")
+    return tuple(names)
+
+
+@dataclass(frozen=True)
+class TablePlan:
+    train: str
+    val: str | None  # the split the convergence rule watches (None: train a fixed budget)
+    test: str
+    configs: tuple[str, ...]  # map models
+    rows: tuple[str, ...]
+    seeds: int
+    out: str
+    options: dict = field(default_factory=dict)  # PredictorTrainOptions fields (seed and threads are per run)
+    threads: int = 1
+    curve_config: str | None = None  # the map model of the learning curve (None: no curve)
+    curve_fractions: tuple[float, ...] = CURVE_FRACTIONS
+    curve_rows: tuple[str, ...] = CURVE_ROWS
+    curve_seeds: int = 1
+
+    def __post_init__(self):
+        check_rows(self.rows)
+        check_rows(self.curve_rows)
+        if self.seeds < 1 or self.curve_seeds < 1:
+            raise ValueError(f"seeds must be >= 1, got {self.seeds} (curve {self.curve_seeds})")
+        bad = [f for f in self.curve_fractions if not 0 < f < 1]
+        if bad:
+            raise ValueError(f"learning-curve fractions must lie in (0, 1) (1 is the table itself), got {bad}")
+
+
+@dataclass(frozen=True, order=True)
+class Run:
+    config: str | None  # map model; None for the rows that need none
+    row: str
+    seed: int
+    fraction: float = 1.0  # of the training episodes
+
+
+def fraction_label(fraction: float) -> str:
+    f = Fraction(fraction).limit_denominator(1000)
+    return "all" if f == 1 else f"{f.numerator}-{f.denominator}"
+
+
+def plan_runs(plan: TablePlan) -> list[Run]:
+    """Every run, the rows in :data:`ROWS` order (the order they are trained), then the curve."""
+    runs = []
+    for name in (n for n in ROWS if n in plan.rows):
+        configs = plan.configs if ROWS[name].needs_map_model else (None,)
+        runs += [Run(c, name, s) for c in configs for s in range(plan.seeds)]
+    if plan.curve_config is not None:
+        for f in sorted(plan.curve_fractions, reverse=True):
+            for name in (n for n in ROWS if n in plan.curve_rows):
+                config = plan.curve_config if ROWS[name].needs_map_model else None
+                runs += [Run(config, name, s, f) for s in range(plan.curve_seeds)]
+    return runs
+
+
+def run_dir_of(plan: TablePlan, run: Run) -> Path:
+    base = Path(plan.out) if run.fraction == 1 else Path(plan.out) / "curve" / fraction_label(run.fraction)
+    return base / (run.config or NO_MAP_MODEL) / run.row / f"seed{run.seed}"
+
+
+def describe_run(run: Run) -> str:
+    curve = "" if run.fraction == 1 else f" ({fraction_label(run.fraction)} of the training data)"
+    return f"{run.config or NO_MAP_MODEL} {run.row} seed {run.seed}{curve}"
+
+
+# ---------------------------------------------------------------------- scoring
 def scenario_label(name: str) -> str:
     return SCENARIO_LABELS.get(name, name)
 
 
-def score_samples(predictor: Predictor, samples, gt_maps=None, progress: bool = False, desc: str = "score") -> dict:
-    """Run ``predictor`` on every sample; per-agent metrics pooled by (scenario, protocol).
-
-    Returns ``{scenario: {protocol: {metric: [values]}}}`` with an ``"all scenarios"`` entry.
-    ``gt_maps`` (one per sample) replaces the sample's map, for privileged baselines.
-    """
-    out: dict[str, dict[str, dict[str, list[float]]]] = {}
+def score_episodes(predictor: Predictor, samples, gt_maps=None, progress: bool = False, desc: str = "score") -> dict:
+    """Run ``predictor`` on every sample; per test episode and protocol, each metric summed
+    over the scored agents -> ``{protocol: [{"episode", "scenario", "n", metric: sum}]}``
+    (episodes in name order). ``gt_maps`` (one per sample) replaces the sample's map."""
+    sums: dict[tuple[str, str], dict] = {}
     for i, smp in enumerate(tqdm(samples, desc=desc, unit="scene", disable=not progress, leave=False)):
         if not smp.scored_mask.any():
             continue
@@ -68,39 +159,32 @@ def score_samples(predictor: Predictor, samples, gt_maps=None, progress: bool = 
         truth = smp.future[smp.scored_mask]
         metrics = open_loop_metrics(forecast.trajectories, forecast.probabilities, truth, ks=(6,), horizons_s=())
         is_ego = smp.agents["track_ids"][smp.scored_mask] == smp.agents["track_ids"][0]
-        for scenario in (scenario_label(smp.scenario), "all scenarios"):
-            for protocol in PROTOCOLS:
-                keep = is_ego if protocol == "ego" else np.ones_like(is_ego)
-                bucket = out.setdefault(scenario, {}).setdefault(protocol, {})
-                for m in METRICS:
-                    bucket.setdefault(m, []).extend(metrics[m][keep].tolist())
-    return out
+        for protocol in PROTOCOLS:
+            keep = is_ego if protocol == "ego" else np.ones_like(is_ego)
+            entry = sums.setdefault((protocol, smp.episode), {"episode": smp.episode, "scenario": scenario_label(smp.scenario),
+                                                             "n": 0, **{m: 0.0 for m in METRICS}})
+            entry["n"] += int(keep.sum())
+            for m in METRICS:
+                entry[m] += float(np.sum(metrics[m][keep]))
+    return {p: [sums[k] for k in sorted(sums) if k[0] == p] for p in PROTOCOLS}
 
 
-def means(scores: dict) -> dict:
-    """Per-agent lists -> {scenario: {protocol: {metric: mean, "n": agents}}}."""
-    return {s: {p: {**{m: float(np.mean(v)) for m, v in d.items()}, "n": len(next(iter(d.values())))}
-                for p, d in by_p.items() if d and len(next(iter(d.values())))}
-            for s, by_p in scores.items()}
+def training_subset(samples: list, fraction: float, seed: int = 0) -> list:
+    """The samples of a fixed ``fraction`` of the training episodes, per scenario (at least
+    one each): a seeded order of the episodes, so smaller fractions are subsets of larger."""
+    if fraction == 1:
+        return samples
+    by_scenario: dict[str, list[str]] = {}
+    for name in sorted({s.episode for s in samples}):
+        by_scenario.setdefault(next(s.scenario for s in samples if s.episode == name), []).append(name)
+    keep = set()
+    for scenario, names in sorted(by_scenario.items()):
+        order = np.random.default_rng(seed).permutation(len(names))
+        keep |= {names[i] for i in order[:max(1, math.ceil(fraction * len(names)))]}
+    return [s for s in samples if s.episode in keep]
 
 
-@dataclass(frozen=True)
-class TablePlan:
-    train: str
-    test: str
-    configs: tuple[str, ...]
-    setups: tuple[str, ...]
-    seeds: int  # for the headline configs' rows
-    headline: tuple[str, ...]  # the configs whose rows get ``seeds`` seeds (the others get one)
-    steps: int
-    max_minutes: float | None
-    out: str
-    threads: int = 1
-
-    def seeds_for(self, config: str) -> range:
-        return range(self.seeds if config in self.headline else 1)
-
-
+# ---------------------------------------------------------------------- what produced a run
 def _features(root: str, config: str) -> Path:
     path = Path(root) / "features" / config
     if not path.exists():
@@ -108,8 +192,106 @@ def _features(root: str, config: str) -> Path:
     return path
 
 
-def run_dir_of(plan: TablePlan, config: str | None, setup: str, seed: int) -> Path:
-    return Path(plan.out) / (config or "gt") / setup / f"seed{seed}"
+def _manifest_sha(folder: str | Path) -> str:
+    path = Path(folder) / "manifest.json"
+    if not path.exists():
+        raise ValueError(f"{path} is missing: {folder} is not a `bevenv generate` dataset or feature cache")
+    return file_sha256(path)
+
+
+def _roots(plan: TablePlan) -> dict[str, str]:
+    return {k: v for k, v in (("train", plan.train), ("val", plan.val), ("test", plan.test)) if v is not None}
+
+
+def run_producer(plan: TablePlan, run: Run) -> dict:
+    """The fingerprint of a run: bevenv, the predictor's code, the row, the data and feature
+    manifests, the training options and the share of the training data."""
+    from ..agents.predictors.hivt.config import HivtConfig
+    from ..agents.predictors.hivt.model import HivtModel
+
+    row = ROWS[run.row]
+    data = {k: _manifest_sha(v) for k, v in _roots(plan).items()}
+    if row.needs_map_model:
+        data.update({f"{k} features": _manifest_sha(_features(v, run.config)) for k, v in _roots(plan).items()})
+    return producer({"row": row.name, "setup": row.setup, **dict(row.overrides), **component_fingerprint("hivt", HivtModel(HivtConfig()))},
+                    data=data, options=dict(plan.options), threads=plan.threads, fraction=run.fraction,
+                    scorer=file_sha256(inspect.getsourcefile(open_loop_metrics)))
+
+
+def reference_producer(plan: TablePlan) -> dict:
+    predictors = {name: component_fingerprint(name, make_predictor(name)) for name in REFERENCES}
+    return producer(predictors, data={"test": _manifest_sha(plan.test)},
+                    scorer=file_sha256(inspect.getsourcefile(open_loop_metrics)))
+
+
+def _stale(path: Path, expected: dict) -> list[str]:
+    """What changed since the record at ``path`` was made ([] if it is ours or absent)."""
+    if not path.exists():
+        return []
+    found = json.loads(path.read_text()).get("producer")
+    return [] if found == expected else differences(found, expected)
+
+
+def refuse_stale(stale: dict[str, list[str]]) -> None:
+    if stale:
+        what = "; ".join(f"{name} ({', '.join(changes[:4])}{', ...' if len(changes) > 4 else ''})" for name, changes in stale.items())
+        raise ValueError(f"paper-table: runs made by another producer than this build's: {what}. "
+                         "Rerun with --overwrite to train them again, or use another --out")
+
+
+# ---------------------------------------------------------------------- training and scoring runs
+def row_config(row: Row, train_samples: list):
+    """The HiVT config of a row, sized to the samples' BEV grid where it reads one."""
+    from ..agents.predictors.hivt.config import HivtConfig
+
+    cfg = HivtConfig(setup=row.setup, **dict(row.overrides))
+    if row.setup == "bev":
+        channels, rows, cols = next(s.bev for s in train_samples).shape
+        cfg = replace(cfg, bev_channels=int(channels), bev_size=(int(rows), int(cols)))
+    return cfg
+
+
+def _train_and_score(plan: TablePlan, run: Run, run_dir: Path, progress: bool) -> dict:
+    """Train (resuming what ``run_dir`` holds) and score one run; returns its record."""
+    from ..agents.predictors.hivt.data import load_samples
+    from ..agents.predictors.hivt.predictor import HivtPredictor
+    from ..agents.predictors.hivt.train import PredictorTrainOptions, train_predictor
+
+    row = ROWS[run.row]
+    features = lambda root: _features(root, run.config) if row.needs_map_model else None
+    train = training_subset(load_samples(plan.train, features(plan.train), row.setup, progress=progress), run.fraction)
+    val = load_samples(plan.val, features(plan.val), row.setup) if plan.val else None
+    options = PredictorTrainOptions(**{**plan.options, "seed": run.seed, "threads": plan.threads})
+    summary = train_predictor(row_config(row, train), train, run_dir, options, val_samples=val, perception=run.config,
+                              progress=progress, command=f"(bevenv paper-table) {describe_run(run)}")
+    if summary["interrupted"]:
+        raise SystemExit(f"paper-table: training of {run_dir} was stopped; run the command again to resume it")
+    del train, val
+    checkpoint = Path(summary.get("best_checkpoint") or run_dir / "checkpoint.pt")
+    test = load_samples(plan.test, features(plan.test), row.setup)
+    episodes = score_episodes(HivtPredictor(checkpoint), test, progress=progress, desc=describe_run(run))
+    return {**asdict(run), "setup": row.setup, "train": summary, "checkpoint": str(checkpoint),
+            "checkpoint_sha256": file_sha256(checkpoint), "episodes": episodes}
+
+
+def run_reference(plan: TablePlan, progress: bool, overwrite: bool = False) -> dict:
+    """Constant velocity and lane following (GT map) on the test frames: {name: record}."""
+    from ..agents.predictors.hivt.data import gt_maps, load_samples
+
+    path = Path(plan.out) / "reference_scores.json"
+    expected = reference_producer(plan)
+    stale = _stale(path, expected)
+    if stale and not overwrite:
+        refuse_stale({"the references": stale})
+    if path.exists() and not stale:
+        return json.loads(path.read_text())["records"]
+    Path(plan.out).mkdir(parents=True, exist_ok=True)
+    test = load_samples(plan.test, None, "gt-map")
+    maps = gt_maps(plan.test, test)
+    records = {name: {"row": name, "seed": 0, "episodes": score_episodes(make_predictor(name), test, maps, progress, desc=name)}
+               for name in REFERENCES}
+    write_json_atomic(path, {"producer": expected, "records": records})
+    return records
 
 
 def _alive(pid_text: str) -> bool:
@@ -148,207 +330,146 @@ def _claim(run_dir: Path):
     yield False
 
 
-def _train_and_score(plan: TablePlan, config: str | None, setup: str, seed: int, run_dir: Path, progress: bool) -> dict:
-    """Train (resuming a checkpoint in ``run_dir``) and score one run; returns its record."""
-    from ..agents.predictors.hivt.config import HivtConfig
-    from ..agents.predictors.hivt.data import load_samples
-    from ..agents.predictors.hivt.predictor import HivtPredictor
-    from ..agents.predictors.hivt.train import PredictorTrainOptions, train_predictor
-
-    features = lambda root: None if setup == "gt-map" else _features(root, config)
-    train = load_samples(plan.train, features(plan.train), setup, progress=progress)
-    cfg = HivtConfig(setup=setup)
-    if setup == "bev":
-        bev = next(s.bev for s in train)
-        cfg = replace(cfg, bev_channels=int(bev.shape[0]), bev_size=(int(bev.shape[1]), int(bev.shape[2])))
-    opts = PredictorTrainOptions(steps=plan.steps, max_minutes=plan.max_minutes, seed=seed, threads=plan.threads)
-    summary = train_predictor(cfg, train, run_dir, opts, perception=config, progress=progress,
-                              command=f"(bevenv paper-table) {config} {setup} seed {seed}")
-    if summary["interrupted"]:
-        raise SystemExit(f"paper-table: training of {run_dir} was stopped; run the command again to resume it")
-    del train
-    test = load_samples(plan.test, features(plan.test), setup)
-    scores = means(score_samples(HivtPredictor(run_dir / "checkpoint.pt"), test, progress=progress, desc=f"{config} {setup}"))
-    return {"config": config, "setup": setup, "seed": seed, "train": summary, "scores": scores}
-
-
-def run_reference(plan: TablePlan, progress: bool) -> dict:
-    """Constant velocity and lane following (GT map) on the test frames."""
-    from ..agents.predictors.hivt.data import gt_maps, load_samples
-
-    path = Path(plan.out) / "reference_scores.json"
-    if path.exists():
-        return json.loads(path.read_text())
-    test = load_samples(plan.test, None, "gt-map")
-    maps = gt_maps(plan.test, test)
-    record = {name: means(score_samples(make_predictor(name), test, maps, progress, desc=name))
-              for name in ("constant_velocity", "lane_following")}
-    _write_json(path, record)
-    return record
-
-
 RUN_RESOURCES = Resources(cpus=1, memory_mb=4096)  # CPUs: the plan's threads; the trainer runs on CPU only
 
 
-def _run_in_worker(run: tuple[str | None, str, int], shared) -> dict:
+def _run_in_worker(run: Run, shared) -> dict:
     plan = shared["plan"]
-    return _train_and_score(plan, *run, run_dir_of(plan, *run), shared["progress"])
+    return _train_and_score(plan, run, run_dir_of(plan, run), shared["progress"])
 
 
-def describe_run(run: tuple[str | None, str, int]) -> str:
-    config, setup, seed = run
-    return f"{config or 'gt'} {setup} seed {seed}"
+def _stale_runs(plan: TablePlan, runs: list[Run], producers: dict[Run, dict]) -> dict[Run, list[str]]:
+    """Runs whose folder (scores, or a training begun) was made by another producer."""
+    out = {}
+    for run in runs:
+        folder = run_dir_of(plan, run)
+        changes = _stale(folder / "scores.json", producers[run]) or _stale(folder / "producer.json", producers[run])
+        if changes:
+            out[run] = changes
+    return out
 
 
 def build(plan: TablePlan, progress: bool = True, train: bool = True, workers: int = 1,
-          backend: str | Backend = "local", ray_address: str | None = None) -> dict:
+          backend: str | Backend = "local", ray_address: str | None = None, overwrite: bool = False) -> dict:
     """Every run of the plan (trained unless done; with ``train=False`` only the finished
-    ones) -> {(config, setup): [records over seeds]}.
+    ones) -> {(fraction, config, row): [records over seeds]}, in the plan's order.
 
     One task per training run on ``backend``; the worker trains in the run's folder (on a
     cluster: a filesystem every node mounts, as for the datasets), resuming its checkpoint
     after a crash, and this process claims each run and writes its ``scores.json``."""
     executor = as_backend(backend, workers, ray_address)  # a bad choice is refused before any work
-    runs = [(None, "gt-map", 0)] if "gt-map" in plan.setups else []  # needs no map model: one run
-    runs += [(c, setup, s) for c in plan.configs for setup in plan.setups if setup != "gt-map"
-             for s in plan.seeds_for(c)]
-    scores_of = lambda run: run_dir_of(plan, *run) / "scores.json"
+    runs = plan_runs(plan)
+    producers = {run: run_producer(plan, run) for run in runs}
+    stale = _stale_runs(plan, runs, producers)
+    if stale and (not overwrite or not train):
+        refuse_stale({describe_run(r): c for r, c in stale.items()})
+    for run in stale:  # overwrite: this build's own output folders, trained again
+        shutil.rmtree(run_dir_of(plan, run))
+    scores_of = lambda run: run_dir_of(plan, run) / "scores.json"
     records = {run: json.loads(scores_of(run).read_text()) for run in runs if scores_of(run).exists()}
     busy = [run for run in runs if run not in records and not train]
     with ExitStack() as claims:
         mine = []
         for run in runs:
             if run not in records and train:
-                (mine if claims.enter_context(_claim(run_dir_of(plan, *run))) else busy).append(run)
+                (mine if claims.enter_context(_claim(run_dir_of(plan, run))) else busy).append(run)
+        for run in mine:
+            write_json_atomic(run_dir_of(plan, run) / "producer.json", {"producer": producers[run]})
         in_process = backend == "local" and workers == 1
         job = Job(_run_in_worker, {"plan": plan, "progress": progress and in_process},
                   resources=replace(RUN_RESOURCES, cpus=plan.threads), describe=describe_run)
         bar = Progress(len(runs), "paper-table", "run", progress, initial=len(runs) - len(mine))
         with executor:
             for run, record in bar.results(executor.run(job, mine)):
-                _write_json(scores_of(run), record)
+                record = {**record, "producer": producers[run]}
+                write_json_atomic(scores_of(run), record)
                 records[run] = record
         bar.close()
     if busy:
         print(f"paper-table: not finished (left out of the table): {', '.join(map(describe_run, busy))}", file=sys.stderr)
     bar.raise_failures()
     results: dict = {}
-    for run in runs:  # the plan's order, whatever order the runs finished in
+    for run in runs:
         if run in records:
-            results.setdefault(run[:2], []).append(records[run])
+            results.setdefault((run.fraction, run.config, run.row), []).append(records[run])
     return results
-
-
-# ---------------------------------------------------------------------- the table
-def _stat(records: list[dict], scenario: str, protocol: str, metric: str) -> tuple[float, float, int]:
-    vals = [r["scores"][scenario][protocol][metric] for r in records if protocol in r["scores"].get(scenario, {})]
-    if not vals:
-        return float("nan"), float("nan"), 0
-    return float(np.mean(vals)), float(np.std(vals)) if len(vals) > 1 else float("nan"), len(vals)
-
-
-def _cell(mean: float, std: float) -> str:
-    return f"{mean:.3f}" if np.isnan(std) else f"{mean:.3f} ± {std:.3f}"
-
-
-def _change(value: float, base: float) -> str:
-    return "" if np.isnan(value) or np.isnan(base) or base == 0 else f" ({100 * (value - base) / base:+.1f}%)"
-
-
-def format_table(results: dict, reference: dict, protocol: str, scenario: str = "all scenarios") -> str:
-    header = f"| map model | setup | seeds | {' | '.join(METRICS)} |\n|---|---|---|" + "---|" * len(METRICS)
-    lines = [header]
-    for name, label in (("constant_velocity", "constant velocity"), ("lane_following", "lane following (GT map)")):
-        row = reference[name].get(scenario, {}).get(protocol)
-        if row:
-            lines.append(f"| — | {label} | — | " + " | ".join(f"{row[m]:.3f}" for m in METRICS) + " |")
-    for (config, setup), records in results.items():
-        base = results.get((config, "baseline"))
-        cells = []
-        for m in METRICS:
-            mean, std, _ = _stat(records, scenario, protocol, m)
-            ref = _stat(base, scenario, protocol, m)[0] if base and setup != "baseline" and config else float("nan")
-            cells.append(_cell(mean, std) + _change(mean, ref))
-        lines.append(f"| {config or '—'} | {setup} | {len(records)} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def format_per_scenario(results: dict, reference: dict, scenarios: Sequence[str], protocol: str = "all") -> str:
-    lines = [f"| map model | setup | {' | '.join(scenarios)} |", "|---|---|" + "---|" * len(scenarios)]
-    for name in ("constant_velocity", "lane_following"):
-        vals = [reference[name].get(s, {}).get(protocol, {}).get("minFDE_6", float("nan")) for s in scenarios]
-        lines.append(f"| — | {name} | " + " | ".join(f"{v:.3f}" for v in vals) + " |")
-    for (config, setup), records in results.items():
-        vals = [_stat(records, s, protocol, "minFDE_6")[0] for s in scenarios]
-        lines.append(f"| {config or '—'} | {setup} | " + " | ".join(f"{v:.3f}" for v in vals) + " |")
-    return "\n".join(lines)
-
-
-def target_checks(results: dict, reference: dict, scenarios: Sequence[str]) -> list[str]:
-    """The issue's targets, each line saying met or missed with the numbers."""
-    lines = []
-    for (config, setup), records in results.items():
-        for s in scenarios:
-            ours, cv = _stat(records, s, "all", "minFDE_6")[0], reference["constant_velocity"][s]["all"]["minFDE_6"]
-            ok = "met" if ours < cv else "MISSED"
-            lines.append(f"- {config or 'gt'} {setup} vs constant velocity, {s} minFDE_6 (all): {ours:.3f} vs {cv:.3f} — {ok}")
-    for config in ("maptr", "streammapnet"):
-        if (config, "bev") in results and (config, "baseline") in results:
-            bev = _stat(results[(config, "bev")], "all scenarios", "all", "minFDE_6")[0]
-            base = _stat(results[(config, "baseline")], "all scenarios", "all", "minFDE_6")[0]
-            ok = "met" if bev < base else "MISSED"
-            lines.append(f"- {config} (temporal encoder) bev vs baseline, minFDE_6 (all): {bev:.3f} vs {base:.3f} — {ok}")
-    return lines
-
-
-def write_markdown(results: dict, reference: dict, plan: TablePlan, path: str | Path, command: str) -> Path:
-    scenarios = sorted(s for s in reference["constant_velocity"] if s != "all scenarios")
-    base, bev = PAPER_ANCHOR["baseline"], PAPER_ANCHOR["bev"]
-    text = [
-        "# The paper's prediction table, in simulation",
-        "",
-        "Built by one command (resumable; the runs and their checkpoints are in "
-        f"`{plan.out}/`), after the prediction datasets and each map model's features exist:",
-        "",
-        "```bash",
-        *PREREQUISITES,
-        command,
-        "```",
-        "",
-        f"HiVT-style predictor (embedding 64), trained {plan.steps} steps of batch 16"
-        + (f" or {plan.max_minutes:g} CPU minutes, whichever came first," if plan.max_minutes else ",")
-        + f" on `{plan.train}`, scored on the held-out `{plan.test}` (the same frames and agents for every row:"
-        " full 2 s history, full 3 s future, inside the 60 m x 30 m perception range). K = 6; MR at 2 m."
-        f" {', '.join(f'`{h}`' for h in plan.headline)} rows: mean ± std over {plan.seeds} training seeds; others one seed.",
-        "(%) is the change against `baseline` of the same map model (negative is better).",
-        "What the numbers say, and the runtime claim: [prediction.md](prediction.md#results-2-core-cpu-2026-12-14).",
-        "",
-        f"Paper anchor (nuScenes, HiVT + MapTR, minADE/minFDE/MR): baseline {base[0]:.4f} / {base[1]:.4f} / {base[2]:.4f},"
-        f" BEV {bev[0]:.4f} / {bev[1]:.4f} / {bev[2]:.4f} ({100 * (bev[1] - base[1]) / base[1]:+.1f}% minFDE).",
-        "",
-        "## All agents (`all` protocol)",
-        "",
-        format_table(results, reference, "all"),
-        "",
-        "## The ego only (`ego` protocol)",
-        "",
-        format_table(results, reference, "ego"),
-        "",
-        "## minFDE_6 per scenario (`all` protocol)",
-        "",
-        format_per_scenario(results, reference, scenarios),
-        "",
-        "## Targets",
-        "",
-        *target_checks(results, reference, scenarios),
-        "",
-    ]
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(text))
-    return path
 
 
 def command_line() -> str:
     """The command that builds this table: this one, less the flags that only report or quieten."""
-    return "bevenv " + " ".join(shlex.quote(a) for a in sys.argv[1:] if a not in ("--report", "--quiet"))
+    return "bevenv " + " ".join(shlex.quote(a) for a in sys.argv[1:] if a not in ("--report", "--quiet", "--overwrite"))
+
+
+# ---------------------------------------------------------------------- the command
+def add_paper_table_arguments(table) -> None:
+    from ..argtypes import comma_list
+    from .backend import add_backend_arguments
+
+    table.add_argument("--train", default="data/pred_train", help="prediction training split (with features/<config>/)")
+    table.add_argument("--val", default="data/pred_val", help="validation split the convergence rule watches ('' for none)")
+    table.add_argument("--test", default="data/pred_test", help="held-out split (with features/<config>/)")
+    table.add_argument("--configs", type=comma_list, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"],
+                       help="map models (each needs features/<config>/ in every split)")
+    table.add_argument("--rows", type=comma_list, default=list(ROWS), help=f"table rows, of {', '.join(ROWS)}")
+    table.add_argument("--seeds", type=int, default=3, help="training seeds per row")
+    table.add_argument("--curve-config", default=None,
+                       help="map model of the learning curve (default: the first of --configs; 'off' for no curve)")
+    table.add_argument("--curve-fractions", type=comma_list, default=["1/16", "1/4", "1/2"],
+                       help="shares of the training episodes below the whole (the whole is the table's own runs)")
+    table.add_argument("--curve-seeds", type=int, default=1, help="training seeds per learning-curve point below the whole")
+    table.add_argument("--steps", type=int, default=1000, help="training steps (batch 16) per run: equal for every row")
+    table.add_argument("--max-minutes", type=float, default=10.0, help="CPU minutes per training run at most")
+    table.add_argument("--threads", type=int, default=1)
+    table.add_argument("--out", default="runs/paper_table")
+    table.add_argument("--doc", default="docs/prediction_table.md", help="write the markdown table here")
+    table.add_argument("--figure", default="docs/figures/learning_curve.png", help="the learning-curve figure")
+    table.add_argument("--report", action="store_true", help="train nothing: the table of the runs finished so far")
+    table.add_argument("--overwrite", action="store_true", help="train again the runs another producer made")
+    table.add_argument("--quiet", action="store_true")
+    table.add_argument("--workers", type=int, default=1, help="training runs at once (each of --threads threads)")
+    add_backend_arguments(table)
+
+
+def _fraction(text: str) -> float:
+    try:
+        return float(Fraction(text))
+    except (ValueError, ZeroDivisionError):
+        raise ValueError(f"--curve-fractions: {text!r} is not a fraction such as 1/4 or 0.25") from None
+
+
+def training_rule(args) -> tuple[dict, str]:
+    """The trainer's options every run shares, and the sentence stating the rule."""
+    return ({"steps": args.steps, "max_minutes": args.max_minutes},
+            f"{args.steps} steps of batch 16 or {args.max_minutes:g} CPU minutes, whichever comes first")
+
+
+def plan_from_args(args) -> TablePlan:
+    curve = None if args.curve_config == "off" else (args.curve_config or args.configs[0])
+    return TablePlan(train=args.train, val=args.val or None, test=args.test, configs=tuple(args.configs),
+                     rows=check_rows(args.rows), seeds=args.seeds, out=args.out, options=training_rule(args)[0],
+                     threads=args.threads,
+                     curve_config=curve, curve_fractions=tuple(_fraction(f) for f in args.curve_fractions),
+                     curve_seeds=args.curve_seeds)
+
+
+def run_paper_table_command(args) -> int:
+    """Build (or, with ``--report``, only read) every run, print the table, write the page and the figure."""
+    from .figures import learning_curve_figure
+    from .prediction_report import curve_points, format_comparisons, format_rows, write_markdown
+
+    plan = plan_from_args(args)
+    references = run_reference(plan, progress=not args.quiet, overwrite=args.overwrite)
+    results = build(plan, progress=not args.quiet, train=not args.report, workers=args.workers, backend=args.backend,
+                    ray_address=args.ray_address, overwrite=args.overwrite)
+    print(format_rows(results, references, "all"))
+    print(format_comparisons(results, references, "all"))
+    figure = None
+    if plan.curve_config is not None and args.figure:
+        points = curve_points(results, plan)
+        if points:
+            figure = learning_curve_figure(points, args.figure, plan.curve_config)
+            print(f"learning curve: {figure}")
+    if args.doc:
+        rel = None if figure is None else os.path.relpath(figure, Path(args.doc).parent)
+        print(f"table written to {write_markdown(results, references, plan, args.doc, command_line(), rel, training_rule(args)[1])}")
+    return 0

@@ -272,11 +272,11 @@ def test_generate_cache_features_and_paper_table_match_the_local_backend(ray_clu
     scores = {}
     for name, backend in (("local", "local"), ("ray", ray_cluster)):
         root = str(tmp_path / name)
-        plan = TablePlan(train=root, test=root, configs=("maptr",), setups=("baseline", "unc"), seeds=1,
-                         headline=("maptr",), steps=2, max_minutes=None, out=str(tmp_path / name / "table"))
+        plan = TablePlan(train=root, val=None, test=root, configs=("maptr",), rows=("baseline", "unc"), seeds=1,
+                         out=str(tmp_path / name / "table"), options={"steps": 2})
         results = build(plan, progress=False, backend=backend)
-        scores[name] = {key: [r["scores"] for r in records] for key, records in results.items()}
-    assert list(scores["ray"]) == [("maptr", "baseline"), ("maptr", "unc")]  # the plan's order
+        scores[name] = {key: [r["episodes"] for r in records] for key, records in results.items()}
+    assert list(scores["ray"]) == [(1.0, "maptr", "baseline"), (1.0, "maptr", "unc")]  # the plan's order
     assert scores["ray"] == scores["local"]
 
 

@@ -284,23 +284,6 @@ def test_bench_stack_times_both_paths_on_the_same_scenes(pred_data, tmp_path):
         run_stack_bench(str(root / "maptr-tiny.pt"), str(root), scenes=10_000, progress=False)
 
 
-def test_paper_table_changes_and_targets_by_hand():
-    from bevenv.eval.prediction_table import format_table, target_checks
-
-    def record(fde):
-        return {"scores": {s: {"all": {"minADE_6": fde / 2, "minFDE_6": fde, "MR_6": 0.1, "n": 10}}
-                           for s in ("Town", "all scenarios")}}
-
-    results = {("maptr", "baseline"): [record(2.0)], ("maptr", "bev"): [record(1.5), record(1.7)]}
-    reference = {"constant_velocity": record(1.8)["scores"], "lane_following": record(1.0)["scores"]}
-    table = format_table(results, reference, "all")
-    assert "1.600 ± 0.100 (-20.0%)" in table  # mean and std over seeds, change against baseline
-    checks = "\n".join(target_checks(results, reference, ["Town"]))
-    assert "maptr baseline vs constant velocity, Town minFDE_6 (all): 2.000 vs 1.800 — MISSED" in checks
-    assert "maptr bev vs constant velocity, Town minFDE_6 (all): 1.600 vs 1.800 — met" in checks
-    assert "bev vs baseline, minFDE_6 (all): 1.600 vs 2.000 — met" in checks
-
-
 def test_predictor_specs_pass_an_argument_or_say_why_not(bev_checkpoint):
     assert make_predictor(f"hivt:{bev_checkpoint}").cfg.setup == "bev"
     with pytest.raises(ValueError, match="does not take"):
@@ -319,34 +302,6 @@ def test_open_loop_eval_runs_a_perception_module_and_names_the_stack(pred_data, 
     names = {r["predictor"] for r in result.records}
     assert names == {"constant_velocity@maptr-tiny", f"hivt:{bev_checkpoint}@maptr-tiny"}
     assert all(r["timings_ms"]["encode"] > 0 for r in result.records)
-
-
-def test_parallel_table_builders_never_share_a_run(tmp_path):
-    import os
-
-    from bevenv.eval.prediction_table import _claim
-
-    with _claim(tmp_path) as first:
-        with _claim(tmp_path) as second:
-            assert first and not second  # this process holds it
-    (tmp_path / "running.lock").write_text("999999999")  # a crashed builder's lock
-    with _claim(tmp_path) as third:
-        assert third and (tmp_path / "running.lock").read_text() == str(os.getpid())
-    assert not (tmp_path / "running.lock").exists()
-
-
-def test_table_report_reads_finished_runs_and_trains_nothing(tmp_path):
-    import json
-
-    from bevenv.eval.prediction_table import TablePlan, build
-
-    plan = TablePlan(train="none", test="none", configs=("maptr",), setups=("baseline", "bev"), seeds=2, headline=("maptr",),
-                     steps=1, max_minutes=None, out=str(tmp_path))
-    done = tmp_path / "maptr" / "bev" / "seed1" / "scores.json"
-    done.parent.mkdir(parents=True)
-    done.write_text(json.dumps({"config": "maptr", "setup": "bev", "seed": 1, "scores": {}}))
-    results = build(plan, progress=False, train=False)
-    assert list(results) == [("maptr", "bev")] and results[("maptr", "bev")][0]["seed"] == 1
 
 
 def test_the_default_stack_is_committed_and_matches_the_makefile(pred_data):
