@@ -42,6 +42,8 @@ MAP_MODELS := maptr maptrv2 maptrv2-cl streammapnet
 # The prediction datasets (each command resumes, so a second run costs nothing).
 data/pred_test/manifest.json: | setup
 	$(BEVENV) generate --scenarios Roundabout,Intersection,TownTest --episodes 8 --split test --steps 100 --stride 1 --out data/pred_test
+data/pred_val/manifest.json: | setup
+	$(BEVENV) generate --scenarios Roundabout,Intersection,TownVal --episodes 8 --split val --steps 100 --stride 1 --out data/pred_val
 data/pred_train/manifest.json: | setup
 	$(BEVENV) generate --scenarios Roundabout,Intersection,Town --episodes 30 --split train --steps 100 --stride 1 --out data/pred_train
 
@@ -55,10 +57,19 @@ bench: setup data/pred_test/manifest.json
 	OMP_NUM_THREADS=1 $(BEVENV) bench-loop --perception $(PERCEPTION) --predictor $(STACK)
 	OMP_NUM_THREADS=1 $(BEVENV) bench-stack --map-checkpoints checkpoints/maptr.pt,checkpoints/maptrv2.pt,checkpoints/maptrv2-cl.pt,checkpoints/streammapnet.pt
 
-# The paper's table: every map model's features, then every run (about 1.5 h on 2 cores).
-table: setup data/pred_test/manifest.json data/pred_train/manifest.json
-	for m in $(MAP_MODELS); do $(BEVENV) cache-features --checkpoint checkpoints/$$m.pt --data data/pred_test,data/pred_train; done
-	$(BEVENV) paper-table
+# The paper's table (docs/prediction_table.md): the map models' features on the three splits,
+# then every row trained to convergence on validation, 3 seeds, two runs at a time, and the
+# learning curve; resumable (run it again to continue). Then the prediction figure of seed 0.
+TABLE_MAP_MODELS := streammapnet
+TABLE_RUNS := runs/paper_table
+FIGURE_MODEL := $(firstword $(TABLE_MAP_MODELS))
+comma := ,
+table: setup data/pred_test/manifest.json data/pred_train/manifest.json data/pred_val/manifest.json
+	for m in $(TABLE_MAP_MODELS); do $(BEVENV) cache-features --checkpoint checkpoints/$$m.pt --data data/pred_test,data/pred_val,data/pred_train; done
+	OMP_NUM_THREADS=1 $(BEVENV) paper-table --train data/pred_train --val data/pred_val --test data/pred_test \
+		--configs $(subst $() ,$(comma),$(TABLE_MAP_MODELS)) --workers 2 --out $(TABLE_RUNS)
+	$(BEVENV) prediction-figure --features data/pred_test/features/$(FIGURE_MODEL) --checkpoints \
+		$(TABLE_RUNS)/no-map-model/gt-map/seed0/best.pt,$(TABLE_RUNS)/$(FIGURE_MODEL)/baseline/seed0/best.pt,$(TABLE_RUNS)/$(FIGURE_MODEL)/bev/seed0/best.pt,$(TABLE_RUNS)/$(FIGURE_MODEL)/bev-agent/seed0/best.pt
 
 clean:
 	rm -rf $(VENV) runs *.egg-info

@@ -62,8 +62,9 @@ def compare(a: Side, b: Side, protocol: str, scenario: str, metric: str) -> Boot
     b_sums, b_counts, _ = episode_matrix(b.records, protocol, scenario, metric)
     if not np.array_equal(counts, b_counts):
         raise ValueError(f"{a.label} and {b.label} were scored on different agents: no paired comparison")
-    seeds = min(len(a.records), len(b.records))  # pairs by seed index (a one-seed side pairs with every seed)
-    a_sums, b_sums = (x if len(x) == 1 else x[:seeds] for x in (a_sums, b_sums))
+    # seeds pair by index, over the seeds both sides have; a one-seed side (a reference) pairs with every seed
+    several = [len(x) for x in (a_sums, b_sums) if len(x) > 1]
+    a_sums, b_sums = (x[:min(several)] if several else x for x in (a_sums, b_sums))
     return paired_bootstrap(a_sums, b_sums, counts, strata)
 
 

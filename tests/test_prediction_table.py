@@ -101,6 +101,16 @@ def test_comparisons_bold_a_real_difference_and_say_no_difference_otherwise():
     assert not any(line.startswith("| gt-map | gt-map") for line in lines)
 
 
+def test_a_reference_pairs_with_every_seed_of_a_row():
+    results, references = fixture_results()
+    results[(1.0, None, "gt-map")] = [record("gt-map", s, (2.0 + s, 2.0 + s, 2.0 + s)) for s in range(3)]
+    sides = {(c, r): side for c, r, side in report.table_sides(results, references)}
+    d = report.compare(sides[("—", "lane following (GT map)")], sides[("—", "gt-map")], "all", report.ALL_SCENARIOS, "minFDE_6")
+    # gt-map seeds at 2, 3, 4 (mean 3) against lane following at 4: +1 m, between 0 and +2 by the seeds drawn
+    assert d.absolute.value == pytest.approx(1.0) and d.absolute.low == pytest.approx(0.0, abs=0.34) and d.absolute.high > 1.6
+    assert d.n_seeds == 3
+
+
 def test_targets_state_met_or_missed_with_intervals():
     results, references = fixture_results()
     checks = "\n".join(report.target_checks(results, references, ["Roundabout", "Town"]))

@@ -58,8 +58,8 @@ def prediction_figure(checkpoints, data: str, features: str, scenes: list[int], 
             sample = by_setup[predictor.cfg.setup][i]
             img, px = bev_canvas(backgrounds[i].bev.astype(np.float32), grid, gt)
             _draw_forecasts(img, px, sample, predictor.predict(sample.inputs(predictor.requires)))
-            setup = predictor.cfg.setup
-            label = setup if setup == "gt-map" else f"{predictor.checkpoint.get('perception')} {setup}"
+            setup = predictor.cfg.setup + ("-agent" if predictor.cfg.uses_bev and predictor.cfg.bev_frame == "agent" else "")
+            label = f"{predictor.checkpoint.get('perception')} {setup}" if predictor.checkpoint.get("perception") else setup
             panels.append(titled(img, f"{label}, {sample.scenario} t={sample.step}"))
         rows.append(side_by_side(panels))
     fig = np.vstack([x for r in rows for x in (r, np.full((6, r.shape[1], 3), 255, np.uint8))][:-1])
