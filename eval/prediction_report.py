@@ -23,6 +23,7 @@ REFERENCE_LABELS = {"constant_velocity": "constant velocity", "lane_following": 
 PAPER_BEV_VS_BASELINE = {"maptr": -16.8, "streammapnet": -10.0}  # % minFDE_6, HiVT on nuScenes (the paper's anchor)
 TEMPORAL_MAP_MODELS = ("maptr", "streammapnet")
 HEADLINE = "minFDE_6"
+METHOD_LINK = "prediction.md#the-paper-table-how-it-is-built"
 
 
 @dataclass(frozen=True)
@@ -232,19 +233,11 @@ def write_markdown(results: dict, references: dict, plan: TablePlan, path: str |
         "**Comparisons**: % change of A against B (negative: A is better) with its paired bootstrap 95 % interval"
         " over test episodes (resampled within each scenario) and training seeds (resampled by index, the same"
         " draws for A and B). Bold: the interval excludes 0; **no difference**: it holds 0.",
+        f"How the rows, the rule and the statistics are made: [prediction.md]({METHOD_LINK}).",
         "",
-        "## All agents (`all` protocol)",
-        "",
-        format_rows(results, references, "all"),
-        "",
-        format_comparisons(results, references, "all"),
-        "",
-        "## The ego only (`ego` protocol)",
-        "",
-        format_rows(results, references, "ego"),
-        "",
-        format_comparisons(results, references, "ego"),
-        "",
+        *[line for title, protocol in (("All agents", "all"), ("The ego only", "ego"))
+          for line in (f"## {title} (`{protocol}` protocol)", "", format_rows(results, references, protocol), "",
+                       format_comparisons(results, references, protocol), "")],
         "## minFDE_6 per scenario (`all` protocol)",
         "",
         format_per_scenario(results, references, scenarios),
