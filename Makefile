@@ -56,6 +56,7 @@ bench: setup data/pred_test/manifest.json
 	OMP_NUM_THREADS=1 $(BEVENV) bench --steps 200 --vehicles 20,50,100
 	OMP_NUM_THREADS=1 $(BEVENV) bench-loop --perception $(PERCEPTION) --predictor $(STACK)
 	OMP_NUM_THREADS=1 $(BEVENV) bench-stack --map-checkpoints checkpoints/maptr.pt,checkpoints/maptrv2.pt,checkpoints/maptrv2-cl.pt,checkpoints/streammapnet.pt
+	OMP_NUM_THREADS=1 $(BEVENV) bench-train --data data/pred_test
 
 # The paper's table (docs/prediction_table.md): the map models' features on the three splits,
 # then every row trained to convergence on validation, 3 seeds, two runs at a time, and the

@@ -86,7 +86,8 @@ def _epochs(records: list[dict]) -> str:
     def one(train: dict) -> str:
         if "epochs" not in train:
             return f"{train.get('steps', '?')} steps"
-        return f"{train['epochs']}/{train['best_epoch']}{'*' if train.get('stopped_early') else ''}"
+        best = "—" if train.get("best_epoch") is None else f"{train['best_epoch']:.1f}"
+        return f"{train['epochs']:.1f}/{best}{'*' if train.get('stopped_early') else ''}"
     return ", ".join(one(r.get("train", {})) for r in records)
 
 

@@ -43,6 +43,7 @@ from ..predictor import Predictor, make_predictor, validate_forecast
 from .backend import Backend, Job, Progress, Resources, as_backend
 from .forecasting import PROTOCOLS
 from .metrics import open_loop_metrics
+from ..agents.predictors.hivt.config import FEATURE_SETUPS, MAX_EPOCHS, PATIENCE, HivtConfig
 from .provenance import component_fingerprint, differences, file_sha256, producer
 
 METRICS = ("minADE_6", "minFDE_6", "MR_6")
@@ -62,7 +63,7 @@ class Row:
 
     @property
     def needs_map_model(self) -> bool:
-        return self.setup not in ("none", "gt-map")
+        return self.setup in FEATURE_SETUPS
 
 
 ROWS = {r.name: r for r in (Row("gt-map", "gt-map"), Row("none", "none"), Row("baseline", "baseline"), Row("bev", "bev"),
@@ -206,7 +207,6 @@ def _roots(plan: TablePlan) -> dict[str, str]:
 def run_producer(plan: TablePlan, run: Run) -> dict:
     """The fingerprint of a run: bevenv, the predictor's code, the row, the data and feature
     manifests, the training options and the share of the training data."""
-    from ..agents.predictors.hivt.config import HivtConfig
     from ..agents.predictors.hivt.model import HivtModel
 
     row = ROWS[run.row]
@@ -242,8 +242,6 @@ def refuse_stale(stale: dict[str, list[str]]) -> None:
 # ---------------------------------------------------------------------- training and scoring runs
 def row_config(row: Row, train_samples: list):
     """The HiVT config of a row, sized to the samples' BEV grid where it reads one."""
-    from ..agents.predictors.hivt.config import HivtConfig
-
     cfg = HivtConfig(setup=row.setup, **dict(row.overrides))
     if row.setup == "bev":
         channels, rows, cols = next(s.bev for s in train_samples).shape
@@ -417,8 +415,10 @@ def add_paper_table_arguments(table) -> None:
     table.add_argument("--curve-fractions", type=comma_list, default=["1/16", "1/4", "1/2"],
                        help="shares of the training episodes below the whole (the whole is the table's own runs)")
     table.add_argument("--curve-seeds", type=int, default=1, help="training seeds per learning-curve point below the whole")
-    table.add_argument("--steps", type=int, default=1000, help="training steps (batch 16) per run: equal for every row")
-    table.add_argument("--max-minutes", type=float, default=10.0, help="CPU minutes per training run at most")
+    table.add_argument("--max-epochs", type=float, default=MAX_EPOCHS, help="epochs per run at most (the cosine schedule's length)")
+    table.add_argument("--patience", type=int, default=PATIENCE,
+                       help="stop a run after this many validations (one per epoch) without a new best validation minFDE_6")
+    table.add_argument("--max-minutes", type=float, default=None, help="CPU minutes per run at most (a guard; default none)")
     table.add_argument("--threads", type=int, default=1)
     table.add_argument("--out", default="runs/paper_table")
     table.add_argument("--doc", default="docs/prediction_table.md", help="write the markdown table here")
@@ -439,13 +439,18 @@ def _fraction(text: str) -> float:
 
 def training_rule(args) -> tuple[dict, str]:
     """The trainer's options every run shares, and the sentence stating the rule."""
-    return ({"steps": args.steps, "max_minutes": args.max_minutes},
-            f"{args.steps} steps of batch 16 or {args.max_minutes:g} CPU minutes, whichever comes first")
+    if not args.val:
+        raise ValueError("paper-table trains every row to convergence on a validation split: pass --val")
+    options = {"max_epochs": args.max_epochs, "patience": args.patience, "max_minutes": args.max_minutes}
+    guard = f"; at most {args.max_minutes:g} CPU minutes" if args.max_minutes else ""
+    return options, (f"batch 16, AdamW with warm-up and a cosine schedule over {args.max_epochs:g} epochs; validation"
+                     f" minFDE_6 once per epoch; stopped once {args.patience} validations in a row brought no new best"
+                     f" (or after {args.max_epochs:g} epochs{guard}); the best checkpoint by validation is the one scored")
 
 
 def plan_from_args(args) -> TablePlan:
     curve = None if args.curve_config == "off" else (args.curve_config or args.configs[0])
-    return TablePlan(train=args.train, val=args.val or None, test=args.test, configs=tuple(args.configs),
+    return TablePlan(train=args.train, val=args.val, test=args.test, configs=tuple(args.configs),
                      rows=check_rows(args.rows), seeds=args.seeds, out=args.out, options=training_rule(args)[0],
                      threads=args.threads,
                      curve_config=curve, curve_fractions=tuple(_fraction(f) for f in args.curve_fractions),

@@ -82,7 +82,7 @@ def fixture_results():
 def test_rows_are_agent_weighted_means_over_seeds_with_the_epochs():
     results, references = fixture_results()
     table = report.format_rows(results, references, "all")
-    assert "| — | gt-map | 3 | 12/9*, 12/9*, 12/9* | 1.000 ± 0.000 | 2.000 ± 0.000 |" in table
+    assert "| — | gt-map | 3 | 12.0/9.0*, 12.0/9.0*, 12.0/9.0* | 1.000 ± 0.000 | 2.000 ± 0.000 |" in table
     # baseline seed s: (2 x 3 + 1 x (3 + s/10) + 3 x 3) / 6 -> 3 + s/60: mean 3.0167, std 0.0136
     assert "| streammapnet | baseline | 3 | 5 steps, 5 steps, 5 steps |" in table and "3.017 ± 0.014" in table
     assert "| — | lane following (GT map) | — | — |" in table

@@ -145,14 +145,16 @@ class AgentFrameBevAttention(nn.Module):
 
     def forward(self, bev: torch.Tensor, now_xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
         """bev (B, C, H, W); agents' positions (B, N, 2) and heading now -> (B, N, D)."""
+        b, n = now_xy.shape[:2]
         windows, cells_inside = sample_windows(bev, now_xy, cos, sin, self.cfg)
-        tokens = self.patches(windows)  # (B, N, P, D): per-agent keys
-        seen = patchify(cells_inside[:, :, None].float(), self.cfg.patch).amax(-1) > 0  # (B, N, P)
+        tokens = self.patches(windows).flatten(0, 1)  # (B N, P, D): each agent its own keys
+        seen = (patchify(cells_inside[:, :, None].float(), self.cfg.patch).amax(-1) > 0).flatten(0, 1)  # (B N, P)
         here = grid_coords(now_xy, self.cfg)
         query = self.here(F.grid_sample(bev, here[:, :, None], align_corners=False)[..., 0].transpose(1, 2))
+        query = query.reshape(b * n, 1, -1)  # one query per agent
         for block in self.blocks:
             query = block(query, tokens, seen)
-        return query * (here.abs() < 1).all(-1)[..., None]
+        return query.view(b, n, -1) * (here.abs() < 1).all(-1)[..., None]
 
 
 def agent_bev_attention(cfg: HivtConfig) -> nn.Module:

@@ -14,6 +14,7 @@ import numpy as np
 
 from ...perception.figure import bev_canvas, side_by_side, titled
 from ...perception.grid import BevGrid
+from .config import FEATURE_SETUPS
 from .data import gt_maps, load_samples
 from .predictor import HivtPredictor
 
@@ -47,7 +48,8 @@ def prediction_figure(checkpoints, data: str, features: str, scenes: list[int], 
     picked = [scored[k] for k in scenes]
     maps = gt_maps(data, [backgrounds[i] for i in picked])
     predictors = [HivtPredictor(c) for c in checkpoints]
-    by_setup = {p.cfg.setup: load_samples(data, None if p.cfg.setup == "gt-map" else features, p.cfg.setup) for p in predictors}
+    by_setup = {p.cfg.setup: load_samples(data, features if p.cfg.setup in FEATURE_SETUPS else None, p.cfg.setup)
+                for p in predictors}
     first = backgrounds[picked[0]].bev
     cfg = predictors[0].cfg
     grid = BevGrid(cfg.x_range, cfg.y_range, first.shape[1], first.shape[2])
