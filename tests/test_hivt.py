@@ -318,3 +318,30 @@ def test_the_default_stack_is_committed_and_matches_the_makefile(pred_data):
     smp = next(s for s in load_samples(root, features, predictor.cfg.setup) if s.scored_mask.any())
     inputs = smp.inputs(predictor.requires)
     validate_forecast(predictor.predict(inputs), "hivt", inputs.target_ids)
+
+
+def test_the_table_runs_every_row_end_to_end_and_resumes(pred_data, tmp_path):
+    import json
+    from pathlib import Path
+
+    from bevenv import cli
+    from bevenv.eval.prediction_table import ROWS
+
+    root, _, _ = pred_data
+    out = tmp_path / "table"
+    args = ["paper-table", "--train", str(root), "--val", str(root), "--test", str(root), "--configs", "maptr",
+            "--seeds", "1", "--curve-fractions", "1/2", "--max-epochs", "1", "--patience", "1", "--out", str(out),
+            "--doc", str(tmp_path / "table.md"), "--figure", str(tmp_path / "curve.png"), "--quiet"]
+    assert cli.main(args) == 0
+    page = (tmp_path / "table.md").read_text()
+    for name, row in ROWS.items():
+        assert f"| {'maptr' if row.needs_map_model else '—'} | {name} | 1 |" in page
+    assert "| maptr bev-agent | maptr bev |" in page and "## Learning curve" in page and (tmp_path / "curve.png").exists()
+    record = json.loads((out / "maptr" / "bev-agent" / "seed0" / "scores.json").read_text())
+    assert Path(record["checkpoint"]).name == "best.pt" and record["train"]["best_epoch"] is not None
+    assert torch.load(record["checkpoint"], weights_only=True)["config"]["bev_frame"] == "agent"
+    assert sum(e["n"] for e in record["episodes"]["all"]) > 0
+    done = {p: p.stat().st_mtime_ns for p in out.rglob("scores.json")}
+    assert len(done) == len(ROWS) + 3  # the table's rows, and the curve's three at 1/2
+    assert cli.main(args) == 0  # everything finished: nothing is trained or scored again
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("scores.json")} == done
