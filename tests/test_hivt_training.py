@@ -20,7 +20,7 @@ from bevenv.agents.predictors.hivt.model import HivtModel, future_in_agent_frame
 from bevenv.agents.predictors.hivt.scene import StackedScenes, collate
 from bevenv.agents.predictors.hivt.train import PredictorTrainOptions, Validation, train_predictor
 from bevenv.agents.training import batch_indices
-from bevenv.eval.prediction_table import means, score_samples
+from bevenv.eval.prediction_table import score_episodes
 from bevenv.predictor import make_predictor
 from perception_tiny import one_thread  # noqa: F401  (autouse fixture)
 from test_hivt import SMALL, pred_data, random_scene  # noqa: F401  (pred_data: the tiny dataset fixture)
@@ -111,9 +111,10 @@ def test_validation_is_the_scorers_minfde_and_best_pt_is_the_best(pred_data, tmp
     assert summary["stopped_early"] == (len(values) - 1 - best_at >= 2)
     assert summary["epochs"] == pytest.approx(summary["steps"] / len(samples))
     assert summary["samples_per_second"] > 0
-    # the scorer (paper-table's score_samples through the hivt:PATH predictor) agrees on best.pt
+    # the scorer (paper-table's score_episodes through the hivt:PATH predictor) agrees on best.pt
     predictor = make_predictor("hivt", checkpoint=summary["best_checkpoint"])
-    scored = means(score_samples(predictor, samples))["all scenarios"]["all"]["minFDE_6"]
+    episodes = score_episodes(predictor, samples)["all"]
+    scored = sum(e["minFDE_6"] for e in episodes) / sum(e["n"] for e in episodes)
     assert scored == pytest.approx(summary["best_val_minFDE6"], rel=1e-5)
     log = (tmp_path / "run" / "log.csv").read_text().splitlines()
     assert "samples_per_second" in log[0] and "val_minFDE6" in log[0]

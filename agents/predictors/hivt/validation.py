@@ -1,8 +1,8 @@
 """The validation metric of the convergence rule: minFDE_6 over the scored agents, as the table scores.
 
-The same quantity as ``bevenv paper-table``'s score of a split (``score_samples`` in
+The same quantity as ``bevenv paper-table``'s score of a split (``score_episodes`` in
 eval/prediction_table.py: every scored agent of every sample, the open-loop scorer's
-minFDE_6, mean over agents), computed on batches of the stacked validation scenes instead of
+minFDE_6, summed per episode; here the mean over agents), computed on batches of the stacked validation scenes instead of
 one predictor call per sample; tests/test_hivt.py checks that the two agree.
 """
 
