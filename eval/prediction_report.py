@@ -11,12 +11,13 @@ by index, the same draws for A and B); a difference whose 95 % interval holds 0 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from .prediction_table import ALL_SCENARIOS, METRICS, ROWS, TablePlan, fraction_label
+from .prediction_table import ALL_SCENARIOS, METRICS, ROWS, TablePlan
 from .stats import BootstrapDifference, bootstrap_mean, paired_bootstrap
 
 REFERENCE_LABELS = {"constant_velocity": "constant velocity", "lane_following": "lane following (GT map)"}
@@ -195,7 +196,8 @@ def curve_points(results: dict, plan: TablePlan) -> dict[str, list[tuple[float, 
 
 def format_curve(points: dict) -> str:
     fractions = sorted({f for pts in points.values() for f, _, _ in pts})
-    lines = [f"| row | {' | '.join(fraction_label(f) for f in fractions)} |", "|---|" + "---|" * len(fractions)]
+    share = lambda f: "all" if f == 1 else str(Fraction(f).limit_denominator(1000))
+    lines = [f"| row | {' | '.join(share(f) for f in fractions)} |", "|---|" + "---|" * len(fractions)]
     for row, pts in points.items():
         by_f = {f: (n, m) for f, n, m in pts}
         cells = [f"{by_f[f][1].value:.3f} [{by_f[f][1].low:.3f}, {by_f[f][1].high:.3f}] ({by_f[f][0]} samples)"

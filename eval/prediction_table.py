@@ -404,7 +404,7 @@ def add_paper_table_arguments(table) -> None:
     from .backend import add_backend_arguments
 
     table.add_argument("--train", default="data/pred_train", help="prediction training split (with features/<config>/)")
-    table.add_argument("--val", default="data/pred_val", help="validation split the convergence rule watches ('' for none)")
+    table.add_argument("--val", default="data/pred_val", help="validation split the convergence rule watches (with features/<config>/)")
     table.add_argument("--test", default="data/pred_test", help="held-out split (with features/<config>/)")
     table.add_argument("--configs", type=comma_list, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"],
                        help="map models (each needs features/<config>/ in every split)")
@@ -444,7 +444,7 @@ def training_rule(args) -> tuple[dict, str]:
     options = {"max_epochs": args.max_epochs, "patience": args.patience, "max_minutes": args.max_minutes}
     guard = f"; at most {args.max_minutes:g} CPU minutes" if args.max_minutes else ""
     return options, (f"batch 16, AdamW with warm-up and a cosine schedule over {args.max_epochs:g} epochs; validation"
-                     f" minFDE_6 once per epoch; stopped once {args.patience} validations in a row brought no new best"
+                     f" minFDE_6 once per epoch; stopped once {args.patience} validation(s) in a row brought no new best"
                      f" (or after {args.max_epochs:g} epochs{guard}); the best checkpoint by validation is the one scored")
 
 

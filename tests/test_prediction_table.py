@@ -138,7 +138,9 @@ def test_the_learning_curve_points_and_table():
                      curve_config="streammapnet")
     points = report.curve_points(results, plan)
     assert [(f, n) for f, n, _ in points["gt-map"]] == [(0.25, 25), (1.0, 100)] and points["gt-map"][0][2].value == 3.0
-    assert "| gt-map | 3.000 [3.000, 3.000] (25 samples) | 2.000 [2.000, 2.000] (100 samples) |" in report.format_curve(points)
+    curve = report.format_curve(points)
+    assert "| row | 1/4 | all |" in curve
+    assert "| gt-map | 3.000 [3.000, 3.000] (25 samples) | 2.000 [2.000, 2.000] (100 samples) |" in curve
 
 
 def test_the_plan_orders_rows_by_priority_and_adds_the_curve():
