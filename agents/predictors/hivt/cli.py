@@ -13,7 +13,7 @@ from bevenv.argtypes import seed as seed_arg
 
 from ..densetnt.cli import add_train_arguments as add_densetnt_arguments
 from ..densetnt.config import SETUPS as DENSETNT_SETUPS
-from .config import FEATURE_SETUPS, MAX_EPOCHS, PATIENCE, SETUPS
+from .config import BEV_FRAMES, FEATURE_SETUPS, MAX_EPOCHS, PATIENCE, SETUPS
 
 TRAIN_HELP = """Train the HiVT- or DenseTNT-style predictor for one map setup on a prediction dataset.
 
@@ -73,7 +73,7 @@ def _cmd_train(args) -> int:
     if args.val_data:
         val_features = Path(args.val_data) / "features" / Path(features).name if features is not None else None
         val_samples = load_samples(args.val_data, val_features, args.setup, progress=not args.quiet)
-    cfg = HivtConfig(setup=args.setup, embed_dim=args.embed_dim, patch=tuple(args.patch))
+    cfg = HivtConfig(setup=args.setup, embed_dim=args.embed_dim, patch=tuple(args.patch), bev_frame=args.bev_frame)
     if args.setup == "bev":
         cfg = with_bev_grid(cfg, samples)
     return train_and_export(args, cfg, samples, features, train_predictor, export, val_samples=val_samples)
@@ -124,6 +124,8 @@ def add_commands(sub) -> None:
     tr.add_argument("--weight-decay", type=float, default=1e-4)
     tr.add_argument("--embed-dim", type=int, default=64)
     tr.add_argument("--patch", type=int, nargs=2, default=(6, 3), metavar=("ROWS", "COLS"), help="bev setup: BEV cells per patch")
+    tr.add_argument("--bev-frame", choices=BEV_FRAMES, default="ego",
+                    help="bev setup: attend over patches of the ego-frame grid, or of a window turned to each agent's heading")
     tr.add_argument("--seed", type=seed_arg, default=0)
     tr.add_argument("--threads", type=int, default=1)
     tr.add_argument("--max-minutes", type=float, default=None)

@@ -14,6 +14,7 @@ import numpy as np
 
 from ...perception.figure import bev_canvas, side_by_side, titled
 from ...perception.grid import BevGrid
+from .config import FEATURE_SETUPS
 from .data import gt_maps, load_samples
 from .predictor import HivtPredictor
 
@@ -47,7 +48,8 @@ def prediction_figure(checkpoints, data: str, features: str, scenes: list[int], 
     picked = [scored[k] for k in scenes]
     maps = gt_maps(data, [backgrounds[i] for i in picked])
     predictors = [HivtPredictor(c) for c in checkpoints]
-    by_setup = {p.cfg.setup: load_samples(data, None if p.cfg.setup == "gt-map" else features, p.cfg.setup) for p in predictors}
+    by_setup = {p.cfg.setup: load_samples(data, features if p.cfg.setup in FEATURE_SETUPS else None, p.cfg.setup)
+                for p in predictors}
     first = backgrounds[picked[0]].bev
     cfg = predictors[0].cfg
     grid = BevGrid(cfg.x_range, cfg.y_range, first.shape[1], first.shape[2])
@@ -58,8 +60,8 @@ def prediction_figure(checkpoints, data: str, features: str, scenes: list[int], 
             sample = by_setup[predictor.cfg.setup][i]
             img, px = bev_canvas(backgrounds[i].bev.astype(np.float32), grid, gt)
             _draw_forecasts(img, px, sample, predictor.predict(sample.inputs(predictor.requires)))
-            setup = predictor.cfg.setup
-            label = setup if setup == "gt-map" else f"{predictor.checkpoint.get('perception')} {setup}"
+            setup = predictor.cfg.setup + ("-agent" if predictor.cfg.uses_bev and predictor.cfg.bev_frame == "agent" else "")
+            label = f"{predictor.checkpoint.get('perception')} {setup}" if predictor.checkpoint.get("perception") else setup
             panels.append(titled(img, f"{label}, {sample.scenario} t={sample.step}"))
         rows.append(side_by_side(panels))
     fig = np.vstack([x for r in rows for x in (r, np.full((6, r.shape[1], 3), 255, np.uint8))][:-1])
