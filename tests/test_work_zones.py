@@ -20,13 +20,13 @@ from bevenv.world import WorldState
 SMALL = (32, 16)
 
 
-def _episode_digest(scenario: str, seed: int, steps: int, **options) -> str:
+def _episode_digest(scenario: str, seed: int, steps: int, reset_options=None, **options) -> str:
     """sha256 of the world states (track ids, poses, velocities, cues) of every step and the
     images and GT map of every tenth."""
     env = gym.make(f"bevenv/{scenario}-v0", ego="autopilot", image_size=(64, 32), **options)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        obs, info = env.reset(seed=seed)
+        obs, info = env.reset(seed=seed, options=reset_options)
         h = hashlib.sha256()
         for t in range(steps):
             ws = info["world_state"]
@@ -53,7 +53,8 @@ def test_stock_scenarios_are_unchanged_by_default(scenario):
 
 
 def test_town_without_work_zones_is_unchanged():
-    assert _episode_digest("Town", 3, 40, work_zones=0.0) == BEFORE_WORK_ZONES["Town"]
+    # On map seed 0, the one every Town episode drove before Town drew its maps from the train split.
+    assert _episode_digest("Town", 3, 40, {"map_seed": 0}, work_zones=0.0) == BEFORE_WORK_ZONES["Town"]
 
 
 def test_defaults_off_in_stock_on_in_town():
