@@ -18,11 +18,13 @@ def _scenario_list(text: str) -> list[str]:
 
 
 def _cmd_bench(args) -> int:
-    from .eval.bench_sim import format_sim_bench, format_traffic_bench, run_sim_bench, run_traffic_bench
+    from .eval.bench_sim import (format_render_bench, format_sim_bench, format_traffic_bench, run_render_bench,
+                                 run_sim_bench, run_traffic_bench)
 
     print(format_sim_bench(run_sim_bench(args.scenarios, steps=args.steps, seed=args.seed)))
     if args.vehicles:
         print(format_traffic_bench(run_traffic_bench(args.vehicles, steps=args.steps, seed=args.seed)))
+    print(format_render_bench(run_render_bench(steps=args.steps, seed=args.seed)))
     return 0
 
 

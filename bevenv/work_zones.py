@@ -37,7 +37,8 @@ TOWN_RATE = 5.0  # zones per km of road where one may go: the default on Town ma
 CONES, BARRIERS = 0, 1
 KIND_NAMES = ("cones", "barriers")
 ZONE_LENGTH = (40.0, 90.0)  # m, taper included
-TAPER = 12.0  # m: the cones leading across the lane
+TAPER = 12.0  # m: the drums leading across the lane
+TAPER_DRUMS = 5
 END_MARGIN = 15.0  # m kept free at both ends of a lane
 EGO_CLEARANCE = (60.0, 1000.0)  # m from the ego's start: where zones may go
 ZONE_GAP = 30.0  # m between two zones on one road
@@ -55,9 +56,9 @@ ZONE_STREAM = 0x20AE  # the zone generator's key after the episode seed
 
 # What the cameras draw: (length, width, height) m.
 CONE_SIZE = (0.6, 0.6, 1.0)  # channelizer drums, as highway work zones use
-CONE_SPACING = 5.0
+CONE_SPACING = 8.0
 BARRIER_SIZE = (2.0, 0.35, 0.9)
-BARRIER_SPACING = 2.6
+BARRIER_SPACING = 3.0
 BOARD_STRIPES = 5  # boxes across the lane, alternating red and white
 BOARD_SIZE = (0.2, 1.1)  # depth, height
 EDGE_INSET = 0.3  # m inside the lane's edges
@@ -339,7 +340,7 @@ class ZoneParts:
 def zone_parts(zone: WorkZone, network) -> ZoneParts:
     chain = LaneChain(network, zone.lanes)
     edge = zone.open_side() * (chain.width / 2 - EDGE_INSET)  # lateral offset of the side toward the open lane
-    taper = np.linspace(0.0, 1.0, 6)
+    taper = np.linspace(0.0, 1.0, TAPER_DRUMS)
     groups = [(zone.start + taper * TAPER, -edge + taper * 2 * edge, CONE_SIZE, [ORANGE])]  # (s, r, size, colours)
     if zone.kind == CONES:
         run = np.arange(zone.start + TAPER + CONE_SPACING, zone.end + 1e-6, CONE_SPACING)

@@ -5,14 +5,17 @@ same action, so they simulate the same traffic; each step is timed on its own an
 are compared, which keeps the ratio honest on a noisy, shared machine. bevenv's step is the
 whole of it (simulation with the neighbour index of :mod:`bevenv.neighbours`, history, GT
 map, all cameras rendered); raw highway-env runs its own loops. :func:`run_traffic_bench`
-does the same on Highway as the traffic grows.
+does the same on Highway as the traffic grows. :func:`run_render_bench` times the camera
+renderer alone on the same frames with plain boxes (the renderer before lamps), with lamps,
+and with lamps and work zones.
 """
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gymnasium as gym
 import numpy as np
@@ -139,4 +142,63 @@ def format_traffic_bench(rows: list[TrafficBenchRow]) -> str:
     for r in rows:
         lines.append(f"{r.vehicles:>8d} {r.raw_ms:>8.2f} | {r.bevenv_ms:>15.2f} {r.ratio:>6.2f}x | {r.sim_ms:>12.2f} {r.sim_ratio:>7.2f}x {r.render_ms:>8.2f}")
     lines.append("Highway, medians of per-step times (ms); bevenv (neighbour index, cameras on) in lock-step with raw highway-env on the same traffic")
+    return "\n".join(lines)
+
+
+RENDER_VARIANTS = ("boxes", "lamps", "lamps+zones")
+RENDER_BENCH_ZONES = 5.0  # zones per km: Highway's zones come into view often
+
+
+@dataclass(frozen=True)
+class RenderBenchRow:
+    variant: str
+    median_ms: float  # all frames
+    zone_median_ms: float  # the frames with a work zone in view
+    frames: int
+    zone_frames: int
+
+
+def run_render_bench(steps: int = 200, seed: int = 0) -> list[RenderBenchRow]:
+    """Six views at the default size, Highway (ego on autopilot, work zones at
+    RENDER_BENCH_ZONES per km): each frame rendered once per variant, in rotating order, by
+    the env's own renderer on its own ground canvas: plain boxes without lamps (the renderer
+    before lamps and zones), with lamps, and with lamps and the zones' drums and barriers."""
+    env = BevEnv("Highway", ego="autopilot", work_zones=RENDER_BENCH_ZONES)
+    times = {name: [] for name in RENDER_VARIANTS}
+    in_view = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env.reset(seed=seed)
+        action = idle_action(env.action_space)
+        for step in range(steps):
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset(seed=seed + step + 1)
+            state = env.world_state
+            full = env._boxes(state)
+            parts = env._zone_parts.xy
+            vehicles = full.take(slice(0, len(full.xy) - len(parts)))
+            variants = {"boxes": replace(vehicles, lamps=None), "lamps": vehicles, "lamps+zones": full}
+            in_view.append(bool(len(parts)) and float(np.linalg.norm(parts - state.xy[0], axis=1).min()) < env.config.view_distance)
+            for k in range(len(RENDER_VARIANTS)):
+                name = RENDER_VARIANTS[(step + k) % len(RENDER_VARIANTS)]
+                start = time.perf_counter()
+                env._renderer.render(env._canvas, state.xy[0], state.heading[0], variants[name])
+                times[name].append((time.perf_counter() - start) * 1e3)
+    env.close()
+    zoned = np.array(in_view)
+    return [RenderBenchRow(name, float(np.median(v)), float(np.median(np.array(v)[zoned])) if zoned.any() else float("nan"),
+                           len(v), int(zoned.sum())) for name, v in times.items()]
+
+
+def format_render_bench(rows: list[RenderBenchRow]) -> str:
+    (w, h) = DEFAULT_IMAGE_SIZE
+    base = rows[0]
+    head = f"{'six views ' + f'{w}x{h}':<22}{'median ms':>10}{'ratio':>8} | {'zone in view':>12}{'ratio':>8}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r.variant:<22}{r.median_ms:>10.2f}{r.median_ms / base.median_ms:>7.2f}x | {r.zone_median_ms:>12.2f}{r.zone_median_ms / base.zone_median_ms:>7.2f}x")
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    lines.append(f"Highway, ego on autopilot, {RENDER_BENCH_ZONES:g} work zones per km; renderer alone, medians over {base.frames} frames "
+                 f"({base.zone_frames} with a zone in view), variants in rotating order on the same frames; load average {load}")
     return "\n".join(lines)

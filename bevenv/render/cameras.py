@@ -14,7 +14,7 @@ is fixed), per-pixel plane depth for each box face.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import cv2
 import numpy as np
@@ -32,6 +32,7 @@ _FACES = ((0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7), (4, 5, 6, 7))
 _FACE_INDEX = np.array(_FACES)
 _FACE_SHADE = np.array([0.62, 0.72, 0.62, 0.9, 1.0])  # left, rear, right, front, top
 _EDGE_SHADE = 0.45
+_FLAT_SHADE = 0.9  # boxes drawn without outline, as one silhouette
 
 
 @dataclass(frozen=True)
@@ -45,9 +46,14 @@ class Boxes:
     height: np.ndarray  # (V,)
     colors: np.ndarray  # (V, 3) uint8
     lamps: np.ndarray | None = None  # (V, 3) bool: left indicator, right indicator, brake lit; None: no lamps
-    # (V,) bool: edges drawn darker (vehicles); small bright objects (cones) go without, or
-    # their few pixels would be mostly edge. None: every box.
+    # (V,) bool: faces shaded and edges drawn darker (vehicles); small bright objects (drums,
+    # barriers) are drawn as one flat silhouette, or their few pixels would be mostly edge.
+    # None: every box outlined.
     outlined: np.ndarray | None = None
+
+    def take(self, rows) -> "Boxes":
+        """The boxes at ``rows`` (indices or a slice)."""
+        return Boxes(*(None if getattr(self, f.name) is None else getattr(self, f.name)[rows] for f in fields(self)))
 
     def corners(self) -> np.ndarray:
         """(V, 8, 3) box corners in the ego frame."""
@@ -131,6 +137,8 @@ class CameraRenderer:
         self._R = np.stack([c.R for c in self._cams])  # (K, 3, 3) camera-to-ego rotations
         self._t_cam = np.einsum("kj,kji->ki", np.stack([c.t for c in self._cams]), self._R)
         self._K = np.stack([c.K for c in self._cams])
+        # A box centre farther than this from the ego is farther than view_distance from every camera.
+        self._cull_distance = view_distance + float(np.linalg.norm(self.cam_to_ego[:, :3, 3], axis=1).max()) + 1e-6
 
     def render(
         self, canvas: GroundCanvas, ego_xy: np.ndarray, ego_heading: float, boxes: Boxes, count_pixels: bool = False
@@ -142,7 +150,8 @@ class CameraRenderer:
         depth = np.empty((len(self._cams), h, w), np.float32) if self.depth else None
         owners = np.zeros((len(self._cams), h, w), np.uint16) if count_pixels else None
         canvas_to_ego = frames.world_to_ego_matrix(ego_xy, ego_heading) @ np.linalg.inv(canvas.world_to_pixel())
-        visible_boxes = self._visible_boxes(boxes)
+        near = np.flatnonzero(np.hypot(boxes.xy[:, 0], boxes.xy[:, 1]) <= self._cull_distance)
+        visible_boxes = self._visible_boxes(boxes.take(near), near)
         for k, cam in enumerate(self._cams):
             img = images[k]
             img[: cam.row0] = cam.sky[: cam.row0]
@@ -164,9 +173,10 @@ class CameraRenderer:
         counts = np.stack([np.bincount(o.ravel(), minlength=len(boxes.xy) + 1)[1:] for o in owners])
         return images, depth, counts
 
-    def _visible_boxes(self, boxes: Boxes) -> list[list[_BoxView]]:
+    def _visible_boxes(self, boxes: Boxes, rows: np.ndarray) -> list[list[_BoxView]]:
         """Per camera, far to near, the boxes in view; all the per-box geometry that does not
-        depend on clipping is computed here at once for every camera and box."""
+        depend on clipping is computed here at once for every camera and box. ``rows``: each
+        box's row in the caller's Boxes (the renderer passes only those near enough)."""
         out = [[] for _ in self._cams]
         corners, colors = boxes.corners(), boxes.colors.astype(np.float64)
         if len(corners) == 0:
@@ -191,7 +201,7 @@ class CameraRenderer:
         outlined = np.ones(len(corners), bool) if boxes.outlined is None else np.asarray(boxes.outlined, bool)
         for k, v in zip(*np.nonzero(visible)):
             shown = lamp_shown[k, v]
-            out[k].append((distance[k, v], _BoxView(cam_pts[k, v], None if straddles[k, v] else fixed[k, v], front[k, v], hazed[k, v], int(v),
+            out[k].append((distance[k, v], _BoxView(cam_pts[k, v], None if straddles[k, v] else fixed[k, v], front[k, v], hazed[k, v], int(rows[v]),
                                                     lamp_pts[k, v][shown], lamp_colour[v][shown], bool(outlined[v]))))
         return [[view for _, view in sorted(views, key=lambda d: -d[0])] for views in out]
 
@@ -209,6 +219,10 @@ class CameraRenderer:
 
     def _draw_box(self, cam: _CameraModel, img: np.ndarray, depth: np.ndarray | None, view: _BoxView,
                   owners: np.ndarray | None = None) -> None:
+        if not view.outlined and view.fixed_corners is not None and owners is None and depth is None:
+            # a small object (a drum, a barrier): one flat polygon, its silhouette, is enough
+            cv2.fillPoly(img, [cv2.convexHull(view.fixed_corners)], (view.color * _FLAT_SHADE).tolist(), cv2.LINE_AA, 3)
+            return
         faces = np.flatnonzero(view.front)
         if view.fixed_corners is not None:  # wholly in front of the camera: no clipping
             polygons = list(view.fixed_corners[_FACE_INDEX[faces]])
