@@ -34,6 +34,25 @@ def test_the_signalled_branch_comes_first(signal, first):
     np.testing.assert_allclose(f.trajectories[0, 1, -1], [0.0, 30.0])  # the rest keep their order
 
 
+def test_a_branch_that_only_curves_less_the_other_way_is_not_promoted():
+    """Roundabout seed 2000000, step 45, track 3 (ego frame, rounded): signalling its exit
+    (right) on the ring, lane following's modes curve left around the ring (leftward
+    shifts 29.3, 23.8, 22.9) or take the exit (-17.1, -17.9) or go straight (0.0). The exit
+    comes first, not the ring mode that curves least."""
+    t = np.linspace(0, 1, FUTURE_STEPS)[:, None]
+    ends = np.array([[-29.3, 15.0], [17.1, 34.0], [0.0, 40.0], [-23.8, 21.0], [17.9, 34.5], [-22.9, 17.0]])
+    probs = np.array([[0.554, 0.139, 0.03, 0.0, 0.0, 0.277]])
+    f = promote_signalled(Forecast(np.array([3]), (t[None] * ends[:, None])[None], probs), np.array([RIGHT]), np.zeros((1, 2)), np.array([np.pi / 2]))
+    np.testing.assert_allclose(f.trajectories[0, 0, -1], [17.1, 34.0])
+
+
+def test_a_first_choice_already_going_the_signalled_way_stays():
+    f = _three_branches()
+    right_first = Forecast(f.track_ids, f.trajectories[:, [1, 0, 2, 3, 4, 5]], f.probabilities)
+    after = promote_signalled(right_first, np.array([RIGHT]), np.zeros((1, 2)), np.array([np.pi / 2]))
+    np.testing.assert_array_equal(after.trajectories, right_first.trajectories)
+
+
 def test_no_signal_leaves_lane_following_alone():
     before = _three_branches()
     after = promote_signalled(before, np.array([NONE]), np.zeros((1, 2)), np.array([np.pi / 2]))

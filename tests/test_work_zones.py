@@ -271,3 +271,12 @@ def test_check_env_with_work_zones():
     from gymnasium.utils.env_checker import check_env
 
     check_env(BevEnv("Highway", image_size=SMALL, work_zones=5.0), skip_render_check=True)
+
+
+def test_render_bench_times_every_variant_on_the_same_frames():
+    from bevenv.eval.bench_sim import RENDER_VARIANTS, format_render_bench, run_render_bench
+
+    rows = run_render_bench(steps=3)
+    assert [r.variant for r in rows] == list(RENDER_VARIANTS)
+    assert all(r.frames == 3 and r.median_ms > 0 for r in rows)
+    assert "load average" in format_render_bench(rows)

@@ -2,12 +2,13 @@
 
 It reads the ground-truth turn indicators (``PredictionInputs.signals``, from the world
 state: exactly what the lamps show, never-signalling and late drivers included) and runs
-lane following on the given map. For a target signalling left or right it promotes the
-most probable lane-following mode that ends at least SIGNALLED_SHIFT metres further to
-that side than lane following's own first choice (measured across the target's heading):
-the branch into the signalled lane, junction arm or roundabout exit. That mode becomes the
-first, with PROMOTED_PROBABILITY; the others keep their order and share the rest. Targets
-not signalling, or with no such branch, keep lane following's forecast.
+lane following on the given map. For a target signalling left or right whose
+lane-following first choice does not already go that way, it promotes the most probable
+mode that ends at least SIGNALLED_SHIFT metres to that side of the target's heading line,
+and that much further than the first choice: the branch into the signalled lane, junction
+arm or roundabout exit. That mode becomes the first, with PROMOTED_PROBABILITY; the others
+keep their order and share the rest. Targets not signalling, already going the signalled
+way, or with no such branch, keep lane following's forecast.
 
 It is an upper bound on what the cues can give a predictor that sees them through the
 cameras, not a predictor for deployment: it needs the simulator's ground truth.
@@ -41,8 +42,12 @@ def promote_signalled(forecast: Forecast, signal: np.ndarray, xy: np.ndarray, ya
     shift = leftward_shift(traj, xy, yaw) * side[:, None]  # towards the signalled side
     for i in np.flatnonzero(side != 0):
         order = np.argsort(-prob[i], kind="stable")
-        toward = [j for j in order if shift[i, j] - shift[i, order[0]] >= SIGNALLED_SHIFT]
-        if not toward:
+        # Lane following's own first choice when it already goes the signalled way; else its
+        # most probable mode that does. (Only "further that way than the first choice" would
+        # pick, for a driver signalling its roundabout exit, a ring continuation that merely
+        # curves less the other way.)
+        toward = [j for j in order if shift[i, j] >= SIGNALLED_SHIFT and shift[i, j] - shift[i, order[0]] >= SIGNALLED_SHIFT]
+        if shift[i, order[0]] >= SIGNALLED_SHIFT or not toward:
             continue
         best = toward[0]
         rest = [j for j in order if j != best]
