@@ -53,13 +53,14 @@ def test_stock_scenarios_are_unchanged_by_default(scenario):
 
 
 def test_town_without_work_zones_is_unchanged():
-    assert _episode_digest("Town", 3, 40, work_zones=0.0) == BEFORE_WORK_ZONES["Town"]
+    # the digest was taken when every Town episode drove on map 0 (before Town drew its maps from the train split)
+    assert _episode_digest("Town", 3, 40, work_zones=0.0, highway_config={"map_seed": 0}) == BEFORE_WORK_ZONES["Town"]
 
 
 def test_defaults_off_in_stock_on_in_town():
     for name in ("Highway", "Merge", "Exit", "Roundabout"):
         assert BevEnv(name, image_size=SMALL)._zone_rate == 0.0
-    for name in ("Town", "TownTest"):
+    for name in ("Town", "TownVal", "TownTest"):
         assert BevEnv(name, image_size=SMALL)._zone_rate == zoning.TOWN_RATE
     counts = []
     env = BevEnv("TownTest", image_size=SMALL)
