@@ -14,10 +14,11 @@ from __future__ import annotations
 import csv
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -49,18 +50,26 @@ def batch_indices(n: int, step: int, batch_size: int, seed: int, pool: np.ndarra
     return (out if pool is None else np.asarray(pool)[out]).tolist()
 
 
-def stop_on_sigterm() -> dict:
-    """A flag set by SIGTERM (``kill PID``): loops stop after the current step."""
+@contextmanager
+def stop_on_sigterm() -> Iterator[dict]:
+    """A flag set by SIGTERM (``kill PID``) while inside: loops stop after the current step.
+    The previous handler comes back on leaving, so the process is killable again."""
     import signal
     import threading
 
     flag = {"stop": False}
-    if threading.current_thread() is threading.main_thread():
-        def handler(signum, frame):
-            flag["stop"] = True
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
 
-        signal.signal(signal.SIGTERM, handler)
-    return flag
+    def handler(signum, frame):
+        flag["stop"] = True
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def cut_log(path: Path, step: int, fields: list[str]) -> None:
@@ -133,34 +142,34 @@ def train_loop(state: LoopState, *, steps: int, max_minutes: float | None, log_e
     items/s when ``items_per_step`` is given), call ``log_row(state, logs, seconds per step
     since the last row)`` every ``log_every`` steps, and ``save`` every ``ckpt_every`` steps
     and at the end, whatever ends the loop."""
-    sigterm = stop_on_sigterm()
-    bar = tqdm(total=steps, initial=state.step, desc=desc, unit="step", disable=not progress)
-    window = [0, 0.0]  # steps and their seconds since the last log row
-    try:
-        while state.step < steps and not sigterm["stop"] and not state.converged:
-            if max_minutes is not None and state.train_seconds >= 60.0 * max_minutes:
-                state.stopped_for_time = True
-                break
-            t0 = time.perf_counter()
-            logs = one_step(state.step)
-            dt = time.perf_counter() - t0
-            state.train_seconds += dt
-            state.step += 1
-            window[0] += 1
-            window[1] += dt
-            if after_step is not None:
-                state.converged = after_step(state, logs)
-            bar.update()
-            rate = {} if items_per_step is None else {"samples/s": f"{items_per_step * window[0] / window[1]:.0f}"}
-            bar.set_postfix(loss=f"{logs['loss']:.3f}", **rate, **({"val": f"{logs['val']:.3f}"} if "val" in logs else {}))
-            if state.step % log_every == 0 or state.step == steps or "val" in logs:
-                log_row(state, logs, window[1] / window[0])
-                window = [0, 0.0]
-            if state.step % ckpt_every == 0:
-                save()
-    finally:
-        save()
-        bar.close()
+    with stop_on_sigterm() as sigterm:
+        bar = tqdm(total=steps, initial=state.step, desc=desc, unit="step", disable=not progress)
+        window = [0, 0.0]  # steps and their seconds since the last log row
+        try:
+            while state.step < steps and not sigterm["stop"] and not state.converged:
+                if max_minutes is not None and state.train_seconds >= 60.0 * max_minutes:
+                    state.stopped_for_time = True
+                    break
+                t0 = time.perf_counter()
+                logs = one_step(state.step)
+                dt = time.perf_counter() - t0
+                state.train_seconds += dt
+                state.step += 1
+                window[0] += 1
+                window[1] += dt
+                if after_step is not None:
+                    state.converged = after_step(state, logs)
+                bar.update()
+                rate = {} if items_per_step is None else {"samples/s": f"{items_per_step * window[0] / window[1]:.0f}"}
+                bar.set_postfix(loss=f"{logs['loss']:.3f}", **rate, **({"val": f"{logs['val']:.3f}"} if "val" in logs else {}))
+                if state.step % log_every == 0 or state.step == steps or "val" in logs:
+                    log_row(state, logs, window[1] / window[0])
+                    window = [0, 0.0]
+                if state.step % ckpt_every == 0:
+                    save()
+        finally:
+            save()
+            bar.close()
     state.interrupted = sigterm["stop"]
     return state
 

@@ -185,3 +185,13 @@ def test_bench_train_times_both_trainers(pred_data):
     r = bench_train(str(root), steps=2, batch_size=1, rounds=1)
     assert len(r["baseline"]) == len(r["batched"]) == 1 and min(r["baseline"] + r["batched"]) > 0
     assert r["speedup"] == pytest.approx(r["median"]["batched"] / r["median"]["baseline"])
+
+
+def test_the_sigterm_handler_is_restored_after_training(pred_data, tmp_path):
+    import signal
+
+    root, _, _ = pred_data
+    before = signal.getsignal(signal.SIGTERM)
+    train_predictor(tiny_cfg(), load_samples(root, None, "gt-map"), tmp_path / "run",
+                    PredictorTrainOptions(steps=1, batch_size=1, warmup=1), progress=False)
+    assert signal.getsignal(signal.SIGTERM) is before  # a process that trained is killable again
