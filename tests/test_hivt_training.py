@@ -18,7 +18,7 @@ from bevenv.agents.predictors.hivt.data import load_samples
 from bevenv.agents.predictors.hivt.losses import prediction_loss
 from bevenv.agents.predictors.hivt.model import HivtModel, future_in_agent_frame
 from bevenv.agents.predictors.hivt.scene import StackedScenes, collate
-from bevenv.agents.predictors.hivt.train import PredictorTrainOptions, Validation, train_predictor
+from bevenv.agents.predictors.hivt.train import PredictorTrainOptions, Validation, export, train_predictor
 from bevenv.agents.training import batch_indices
 from bevenv.eval.prediction_table import means, score_samples
 from bevenv.predictor import make_predictor
@@ -174,6 +174,8 @@ def test_none_setup_reads_history_only(pred_data, tmp_path):
     assert summary["setup"] == "none" and summary["best_checkpoint"] == str(out / "best.pt")
     predictor = make_predictor("hivt", checkpoint=out / "best.pt")
     assert predictor.requires == frozenset({"history"})
+    exported = torch.load(export(out, tmp_path / "none.pt"), weights_only=True)  # a validated run exports best.pt
+    assert exported["step"] == summary["best_step"]
 
 
 def test_bench_train_times_both_trainers(pred_data):

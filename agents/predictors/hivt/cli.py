@@ -127,7 +127,8 @@ def add_commands(sub) -> None:
     tr.add_argument("--seed", type=seed_arg, default=0)
     tr.add_argument("--threads", type=int, default=1)
     tr.add_argument("--max-minutes", type=float, default=None)
-    tr.add_argument("--export", default=None, help="also write a small weights-only (fp16) checkpoint here")
+    tr.add_argument("--export", default=None,
+                    help="also write a small weights-only (fp16) checkpoint here (of best.pt with --val-data)")
     tr.add_argument("--quiet", action="store_true")
     add_densetnt_arguments(tr)
     tr.set_defaults(func=_cmd_train)

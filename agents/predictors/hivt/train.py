@@ -231,6 +231,9 @@ def train_predictor(cfg: HivtConfig, samples: list[Sample], out_dir: str | Path,
 
 
 def export(out_dir: str | Path, dst: str | Path, half: bool = True, fmt: str = FORMAT, **extra) -> Path:
-    """A weights-only copy of a training checkpoint of format ``fmt`` (no optimizer), fp16 by default."""
-    save_atomic({**weights_only(read_checkpoint(Path(out_dir) / "checkpoint.pt", fmt, "predictor"), half), **extra}, dst)
+    """A weights-only copy (no optimizer; fp16 by default) of a run of format ``fmt``: its
+    ``best.pt`` when it was validated, else its last ``checkpoint.pt``."""
+    best = Path(out_dir) / "best.pt"
+    source = best if best.exists() else Path(out_dir) / "checkpoint.pt"
+    save_atomic({**weights_only(read_checkpoint(source, fmt, "predictor"), half), **extra}, dst)
     return dst
