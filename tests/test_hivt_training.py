@@ -18,7 +18,7 @@ from bevenv.agents.predictors.hivt.data import load_samples
 from bevenv.agents.predictors.hivt.losses import prediction_loss
 from bevenv.agents.predictors.hivt.model import HivtModel, future_in_agent_frame
 from bevenv.agents.predictors.hivt.scene import StackedScenes, collate
-from bevenv.agents.predictors.hivt.train import PredictorTrainOptions, Validation, train_predictor
+from bevenv.agents.predictors.hivt.train import PredictorTrainOptions, Validation, export, train_predictor
 from bevenv.agents.training import batch_indices
 from bevenv.eval.prediction_table import score_episodes
 from bevenv.predictor import make_predictor
@@ -175,6 +175,8 @@ def test_none_setup_reads_history_only(pred_data, tmp_path):
     assert summary["setup"] == "none" and summary["best_checkpoint"] == str(out / "best.pt")
     predictor = make_predictor("hivt", checkpoint=out / "best.pt")
     assert predictor.requires == frozenset({"history"})
+    exported = torch.load(export(out, tmp_path / "none.pt"), weights_only=True)  # a validated run exports best.pt
+    assert exported["step"] == summary["best_step"]
 
 
 def test_bench_train_times_both_trainers(pred_data):
@@ -186,3 +188,13 @@ def test_bench_train_times_both_trainers(pred_data):
     r = bench_train(str(root), steps=2, batch_size=1, rounds=1)
     assert len(r["baseline"]) == len(r["batched"]) == 1 and min(r["baseline"] + r["batched"]) > 0
     assert r["speedup"] == pytest.approx(r["median"]["batched"] / r["median"]["baseline"])
+
+
+def test_the_sigterm_handler_is_restored_after_training(pred_data, tmp_path):
+    import signal
+
+    root, _, _ = pred_data
+    before = signal.getsignal(signal.SIGTERM)
+    train_predictor(tiny_cfg(), load_samples(root, None, "gt-map"), tmp_path / "run",
+                    PredictorTrainOptions(steps=1, batch_size=1, warmup=1), progress=False)
+    assert signal.getsignal(signal.SIGTERM) is before  # a process that trained is killable again
