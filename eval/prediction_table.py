@@ -449,7 +449,7 @@ def training_rule(args) -> tuple[dict, str]:
 
 
 def plan_from_args(args) -> TablePlan:
-    curve = None if args.curve_config == "off" else (args.curve_config or args.configs[0])
+    curve = None if args.curve_config == "off" or not (args.curve_config or args.configs) else (args.curve_config or args.configs[0])
     return TablePlan(train=args.train, val=args.val, test=args.test, configs=tuple(args.configs),
                      rows=check_rows(args.rows), seeds=args.seeds, out=args.out, options=training_rule(args)[0],
                      threads=args.threads,
