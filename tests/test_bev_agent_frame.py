@@ -136,3 +136,19 @@ def test_bad_bev_frame_and_untiled_window_are_refused():
         HivtConfig(setup="bev", bev_frame="world")
     with pytest.raises(ValueError, match="agent's BEV window"):
         HivtConfig(setup="bev", bev_frame="agent", bev_window=(7, 4), patch=(3, 2))
+
+
+def test_padding_agents_changes_nothing_and_the_chosen_agents_match_the_padded_form():
+    torch.manual_seed(0)
+    model = HivtModel(HivtConfig(**{**TINY, **SQUARE})).eval()
+    small, big = square_scene(np.random.default_rng(2), n=3), square_scene(np.random.default_rng(3), n=6)
+    with torch.no_grad():
+        alone = model(collate([small]))["loc"][0, :3]
+        batched = model(collate([small, big]))["loc"][0, :3]
+        batch = collate([small, big])
+        cos, sin = batch.heading.cos(), batch.heading.sin()
+        which = (torch.tensor([0, 1, 1]), torch.tensor([2, 0, 5]))
+        padded = model.agent_bev(batch.bev, batch.xy[:, :, -1], cos, sin)
+        chosen = model.agent_bev(batch.bev, batch.xy[:, :, -1], cos, sin, which)
+    assert torch.allclose(alone, batched, atol=1e-5)
+    assert torch.allclose(chosen, padded[which], atol=1e-6)

@@ -27,6 +27,8 @@ import torch.nn.functional as F
 from .config import HivtConfig
 from .embedding import AttentionBlock, FeatureEmbedding, to_ego
 
+Agents = tuple[torch.Tensor, torch.Tensor]  # (scene, row) indices of the agents to compute, (A,) each
+
 
 def patch_index(xy: torch.Tensor, cfg: HivtConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(..., 2) ego-frame positions -> patch index, offset inside the patch in [-1, 1]^2, inside-grid mask.
@@ -121,8 +123,10 @@ class AgentBevAttention(nn.Module):
         self.pose = FeatureEmbedding(4, cfg.embed_dim)  # cos, sin of heading; offset inside the patch
         self.blocks = _blocks(cfg)
 
-    def forward(self, bev: torch.Tensor, now_xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-        """bev (B, C, H, W); agents' positions (B, N, 2) and heading now -> (B, N, D)."""
+    def forward(self, bev: torch.Tensor, now_xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,
+                which: Agents | None = None) -> torch.Tensor:
+        """bev (B, C, H, W); agents' positions (B, N, 2) and heading now -> (B, N, D), or (A, D)
+        for the agents ``which`` (their scene and row indices) alone."""
         tokens = self.patches(bev)  # (B, P, D)
         idx, offset, inside = patch_index(now_xy, self.cfg)
         query = torch.gather(tokens, 1, idx[..., None].expand(-1, -1, tokens.shape[-1]))
@@ -130,7 +134,8 @@ class AgentBevAttention(nn.Module):
         everywhere = torch.ones(tokens.shape[:2], dtype=torch.bool)
         for block in self.blocks:
             query = block(query, tokens, everywhere)
-        return query * inside[..., None]
+        out = query * inside[..., None]
+        return out if which is None else out[which]
 
 
 class AgentFrameBevAttention(nn.Module):
@@ -143,18 +148,22 @@ class AgentFrameBevAttention(nn.Module):
         self.here = nn.Sequential(nn.Linear(cfg.bev_channels, cfg.embed_dim), nn.LayerNorm(cfg.embed_dim))
         self.blocks = _blocks(cfg)
 
-    def forward(self, bev: torch.Tensor, now_xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-        """bev (B, C, H, W); agents' positions (B, N, 2) and heading now -> (B, N, D)."""
+    def forward(self, bev: torch.Tensor, now_xy: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,
+                which: Agents | None = None) -> torch.Tensor:
+        """As :meth:`AgentBevAttention.forward`; only the agents ``which`` are embedded and attend."""
         b, n = now_xy.shape[:2]
         windows, cells_inside = sample_windows(bev, now_xy, cos, sin, self.cfg)
-        tokens = self.patches(windows).flatten(0, 1)  # (B N, P, D): each agent its own keys
-        seen = (patchify(cells_inside[:, :, None].float(), self.cfg.patch).amax(-1) > 0).flatten(0, 1)  # (B N, P)
         here = grid_coords(now_xy, self.cfg)
-        query = self.here(F.grid_sample(bev, here[:, :, None], align_corners=False)[..., 0].transpose(1, 2))
-        query = query.reshape(b * n, 1, -1)  # one query per agent
+        under = F.grid_sample(bev, here[:, :, None], align_corners=False)[..., 0].transpose(1, 2)  # (B, N, C)
+        pick = (lambda x: x.flatten(0, 1)) if which is None else (lambda x: x[which])  # -> one axis of agents
+        windows, cells_inside, here, under = (pick(x) for x in (windows, cells_inside, here, under))
+        tokens = self.patches(windows)  # (A, P, D): each agent its own keys
+        seen = patchify(cells_inside[:, None].float(), self.cfg.patch).amax(-1) > 0  # (A, P)
+        query = self.here(under)[:, None]  # (A, 1, D): one query per agent
         for block in self.blocks:
             query = block(query, tokens, seen)
-        return query.view(b, n, -1) * (here.abs() < 1).all(-1)[..., None]
+        out = query[:, 0] * (here.abs() < 1).all(-1)[:, None]
+        return out if which is not None else out.view(b, n, -1)
 
 
 def agent_bev_attention(cfg: HivtConfig) -> nn.Module:

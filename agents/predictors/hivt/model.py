@@ -46,7 +46,7 @@ class HivtModel(nn.Module):
             if scene.bev is None:
                 raise ValueError("the bev setup needs scene.bev (the map model's BEV grid)")
             cos, sin = torch.cos(scene.heading), torch.sin(scene.heading)
-            bev = self.agent_bev(scene.bev, scene.xy[:, :, -1], cos, sin)[agents.scene, agents.row]
+            bev = self.agent_bev(scene.bev, scene.xy[:, :, -1], cos, sin, (agents.scene, agents.row))
             local = self.fuse_bev(torch.cat([local, bev], -1))
         elif self.cfg.uses_map:
             local = self.agent_lane(local, agents, scene)
