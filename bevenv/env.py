@@ -36,6 +36,7 @@ from . import signals
 from .detections import TRACK_MODES, observed_state, visible_vehicles
 from .signals import SignalConfig, SignalTracker
 from .vehicle_types import CATEGORIES, MIXES, VehicleTypes
+from .replay import AGENT_MODES, Replay, log_env_kwargs, logged_rollout
 from .trajectory_action import check_trajectory_action, hand_ego_to_tracker, trajectory_space
 from .types import HISTORY_STEPS, MAP_POINTS, STEP_SECONDS, MapClass, VectorMap
 from .world import History, TrackIds, WorldState, snapshot
@@ -105,6 +106,9 @@ class EnvConfig:
     # driver takes the ego along its route and actions are ignored (open-loop evaluation
     # and datasets, where the ego should drive like the traffic around it).
     ego: str = "agent"
+    # "reactive": highway-env's IDM/MOBIL traffic reacts to the ego (nuPlan's CLS-R).
+    # "non_reactive": the other vehicles replay the reference's rollout of the same seed (bevenv.replay, CLS-NR).
+    agents: str = "reactive"
     substeps: int = 1  # simulation steps per 10 Hz step
     # Turn indicators and brake lights (bevenv.signals); they change only the images and the
     # world state's intent fields.
@@ -141,6 +145,10 @@ class EnvConfig:
         """Every option's type and range, each error naming the option and what it accepts."""
         if self.ego not in EGO_DRIVERS:
             raise ValueError(f"ego must be one of {list(EGO_DRIVERS)}, got {self.ego!r}")
+        if self.agents not in AGENT_MODES:
+            raise ValueError(f"agents must be one of {list(AGENT_MODES)}, got {self.agents!r}")
+        if self.agents == "non_reactive" and self.substeps != 1:
+            raise ValueError(f"agents='non_reactive' replays a log kept at 10 Hz: it needs substeps=1, got {self.substeps!r}")
         if self.action not in _ACTIONS:
             raise ValueError(f"action must be one of {list(_ACTIONS)}, got {self.action!r}")
         for name in ("depth", "gt_map"):
@@ -208,6 +216,7 @@ class BevEnv(gym.Env):
         self._sim = self._make_simulator()
         self.action_space = trajectory_space() if self.config.action == "trajectory" else self._sim.action_space
         self._driver = None  # the tracker of action="trajectory"
+        self._replay: Replay | None = None  # the log replay of agents="non_reactive"
         self.observation_space = self._observation_space()
         self._renderer = CameraRenderer(self.rig, depth=self.config.depth, view_distance=self.config.view_distance)
         self._intrinsics = self._renderer.intrinsics
@@ -298,6 +307,11 @@ class BevEnv(gym.Env):
             _hand_ego_to_autopilot(self._sim)
         elif self.config.action == "trajectory":
             self._driver = hand_ego_to_tracker(self._sim)
+        if self.config.agents == "non_reactive":
+            if seed is None:
+                raise ValueError("agents='non_reactive' replays the logged rollout of the episode's seed: call reset(seed=<int>)")
+            log = logged_rollout(self.scenario, seed, options, log_env_kwargs(self.config))
+            self._replay = Replay(log, self._sim.road, self._sim.vehicle)
         self._step = 0
         self._tracks.reset(self._sim.vehicle)
         # Driver styles come from the episode's seed, so they repeat in every process.
@@ -320,7 +334,11 @@ class BevEnv(gym.Env):
         if self._driver is not None:  # the tracker sets the ego's command; highway-env gets none
             self._driver.execute(trajectory)
             action = None
+        if self._replay is not None:
+            self._replay.advance()
         _, reward, terminated, truncated, sim_info = self._sim.step(action)
+        if self._replay is not None:
+            self._replay.sync()
         self._step += 1
         timings = {"sim": (time.perf_counter() - start) * 1e3}
         obs, info = self._observe(timings)
@@ -350,6 +368,10 @@ class BevEnv(gym.Env):
     def simulator(self) -> gym.Env:
         """The highway-env environment underneath (for privileged planners and figures)."""
         return self._sim
+
+    def tracked_vehicles(self) -> dict[int, object]:
+        """Track id -> highway-env vehicle, for every vehicle on the road now (the ego is 0)."""
+        return {self._tracks(v): v for v in self._sim.road.vehicles}
 
     @property
     def geometry(self) -> RoadGeometry:

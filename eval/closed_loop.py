@@ -35,6 +35,7 @@ from ..agents.planners import ActionSpec, LatencyBuffer, Planner, RouteProvider,
 from ..argtypes import comma_list
 from ..env import BevEnv
 from ..predictor import Predictor
+from ..replay import AGENT_MODES, LOG_PLANNER
 from ..types import Forecast
 from ..world import WorldState
 from ..wrappers import ForecastingModule
@@ -179,6 +180,7 @@ class ClosedLoopTask:
     traces_dir: str | None = None
     perception: object = None  # a checkpoint path (loaded once per process) or a Perception
     map_source: str = "gt"
+    agents: str = "reactive"  # bevenv.replay.AGENT_MODES: IDM/MOBIL traffic, or the reference's log replayed
 
     @property
     def label(self) -> str:
@@ -258,6 +260,7 @@ def closed_loop_rollout(env: BevEnv, planner: Planner, module: ForecastingModule
 def make_env(task: ClosedLoopTask, planner: Planner, render_mode: str | None = None) -> BevEnv:
     kwargs = dict(task.env_kwargs)
     kwargs["ego"] = "autopilot" if planner.autopilot else "agent"
+    kwargs["agents"] = task.agents
     if planner.action_mode is not None:
         kwargs["action"] = planner.action_mode
     return BevEnv(task.scenario, render_mode=render_mode, **kwargs)
@@ -283,13 +286,15 @@ def run_closed_loop_episode(task: ClosedLoopTask, predictors: Mapping[str, Predi
     ids = tracer.track_ids()
     if task.traces_dir:
         Path(task.traces_dir).mkdir(parents=True, exist_ok=True)
-        trace.save(Path(task.traces_dir) / f"{task.scenario}_{task.seed}_{task.planner}_{task.predictor}_{task.latency}.npz")
+        trace.save(Path(task.traces_dir) / f"{task.scenario}_{task.seed}_{task.planner}_{task.predictor}_{task.latency}_{task.agents}.npz")
     metrics = {k: _json_value(float(v)) for k, v in metrics.items()}
     metrics["forecast_age_steps"] = _json_value(book["forecast_age_steps"])
     metrics["forecast_ms"] = _json_value(book["forecast_ms_mean"])
     return {
         "kind": "closed_loop", "scenario": task.scenario, "episode": task.episode, "seed": task.seed,
-        "planner": task.planner, "predictor": task.label, "latency": task.latency,
+        "planner": task.planner, "predictor": task.label, "latency": task.latency, "agents": task.agents,
+        # non-reactive agents replay the log: the reference's rollout of this seed among reactive agents
+        "agents_log": {"planner": LOG_PLANNER, "agents": "reactive"} if task.agents == "non_reactive" else None,
         "perception": None if task.perception is None or task.label == task.predictor else
         (str(task.perception) if isinstance(task.perception, (str, Path)) else task.label.split("@", 1)[1]),
         "map_source": task.map_source if task.label != task.predictor else "gt",
@@ -305,8 +310,13 @@ def run_closed_loop_episode(task: ClosedLoopTask, predictors: Mapping[str, Predi
 CLOSED_LOOP_KEYS = ("kind", "scenario", "seed", "planner", "predictor", "latency", "max_steps", "env_kwargs", "metrics")
 
 
+def record_agents(record: dict) -> str:
+    """The record's agent mode (records from before the mode existed are reactive)."""
+    return record.get("agents", "reactive")
+
+
 def episode_key(record: dict) -> tuple:
-    return record["scenario"], record["seed"], record["planner"], record["predictor"], record["latency"]
+    return record["scenario"], record["seed"], record["planner"], record["predictor"], record["latency"], record_agents(record)
 
 
 def producer_label(record: dict) -> str:
@@ -345,6 +355,7 @@ class ClosedLoopRow:
     planner: str
     predictor: str
     latency: str
+    agents: str  # reactive or non_reactive
     metric: str  # a closed-loop metric or statistic, or "<stage>_ms" for a timing median
     mean: float
     ci95: float  # half-width; NaN with one episode
@@ -352,13 +363,14 @@ class ClosedLoopRow:
 
 
 def _group_key(r: dict) -> tuple:
-    return r["scenario"], r["planner"], r["predictor"], r["latency"]
+    return r["scenario"], r["planner"], r["predictor"], r["latency"], record_agents(r)
 
 
 def summarize_closed_loop(records: list[dict]) -> list[ClosedLoopRow]:
-    """One row per scenario x planner x predictor x latency x metric (then timings), episodes as units."""
+    """One row per scenario x planner x predictor x latency x agents x metric (then timings), episodes as units."""
     groups: dict[tuple, list[dict]] = {}
-    order = lambda r: (r["scenario"], r["planner"] != REFERENCE, r["planner"], r["predictor"], r["latency"], r["seed"])
+    order = lambda r: (r["scenario"], record_agents(r) != "reactive", r["planner"] != REFERENCE, r["planner"], r["predictor"],
+                       r["latency"], r["seed"])
     for r in sorted(records, key=order):
         groups.setdefault(_group_key(r), []).append(r)
     rows = []
@@ -423,7 +435,7 @@ _HEADS = {"score": "score", "collision": "collision", "at_fault_collision": "at-
 
 
 def format_closed_loop_table(rows: list[ClosedLoopRow], columns: Sequence[str] = TABLE_COLUMNS) -> str:
-    """One line per scenario x planner x predictor x latency: mean ± 95% CI over episodes.
+    """One line per scenario x planner x predictor x latency x agents: mean ± 95% CI over episodes.
 
     ``collision`` and ``at-fault`` are rates (share of episodes); ``age`` the mean staleness
     of the forecasts the planner used (steps of 0.1 s); ``fcst ms`` the forecasting stack's
@@ -431,14 +443,14 @@ def format_closed_loop_table(rows: list[ClosedLoopRow], columns: Sequence[str] =
     """
     cells: dict[tuple, dict[str, ClosedLoopRow]] = {}
     for r in rows:
-        cells.setdefault((r.scenario, r.planner, r.predictor, r.latency), {})[r.metric] = r
-    head = ["scenario", "planner", "predictor", "latency", "eps", *(_HEADS.get(c, c) for c in columns)]
+        cells.setdefault((r.scenario, r.planner, r.predictor, r.latency, r.agents), {})[r.metric] = r
+    head = ["scenario", "planner", "predictor", "latency", "agents", "eps", *(_HEADS.get(c, c) for c in columns)]
     body = []
     for key, by_metric in cells.items():
         eps = max((r.n_episodes for r in by_metric.values() if r.metric == "score" or r.metric == "collision"), default=0)
         body.append([*key, str(eps), *(_cell(by_metric.get(c), 1 if c == "forecast_ms" else 2) for c in columns)])
     widths = [max(len(line[i]) for line in [head, *body]) for i in range(len(head))]
-    fmt = lambda line: "  ".join(c.ljust(w) if i < 4 else c.rjust(w) for i, (c, w) in enumerate(zip(line, widths)))
+    fmt = lambda line: "  ".join(c.ljust(w) if i < 5 else c.rjust(w) for i, (c, w) in enumerate(zip(line, widths)))
     return "\n".join([fmt(head), "-" * len(fmt(head)), *map(fmt, body),
                       f"({CI_METHOD}; collision and at-fault are episode rates; age in 0.1 s steps)"])
 
@@ -468,7 +480,18 @@ def _episode_in_worker(task: ClosedLoopTask, shared: Mapping) -> dict:
 
 def describe_closed_loop_episode(task: ClosedLoopTask) -> str:
     """How a failed episode is reported: the episode and seed, and which stack drove it."""
-    return f"{describe_episode(task)} {task.planner}/{task.label}/{task.latency}"
+    return f"{describe_episode(task)} {task.planner}/{task.label}/{task.latency}/{task.agents}"
+
+
+def check_agent_modes(agents: Sequence[str], env_kwargs: Mapping) -> list[str]:
+    """The agent modes of a run, each one of AGENT_MODES, or a ValueError."""
+    if "agents" in env_kwargs:
+        raise ValueError("the agent mode is a run option (agents=..., --agents), not an env_kwargs entry")
+    modes = list(dict.fromkeys(agents))
+    bad = [a for a in modes if a not in AGENT_MODES]
+    if bad or not modes:
+        raise ValueError(f"agents must be a non-empty list of {list(AGENT_MODES)}, got {list(agents)!r}")
+    return modes
 
 
 def _resolve_planners(planners: Sequence[str | Planner]) -> dict[str, Planner]:
@@ -498,6 +521,7 @@ def evaluate_closed_loop(
     progress: bool = True,
     backend: str | Backend = "local",
     ray_address: str | None = None,
+    agents: Sequence[str] = ("reactive",),
 ) -> ClosedLoopResult:
     """Run (or resume) a closed-loop evaluation; write results.jsonl, summary.json, summary.csv.
 
@@ -509,7 +533,10 @@ def evaluate_closed_loop(
     ``<name>@<perception>``; each carries the fingerprint of what produced it, and a resume
     refuses another producer's records under the same names (``overwrite`` replaces them).
     ``backend`` ("local" or "ray", :mod:`bevenv.eval.backend`) runs the episodes; records
-    are written here only.
+    are written here only. ``agents`` lists the modes of the other vehicles to run every
+    combination under (:mod:`bevenv.replay`): ``reactive`` (IDM/MOBIL, nuPlan's CLS-R) and
+    ``non_reactive`` (the reference's rollout of the seed replayed, CLS-NR); each mode has
+    its own reference episodes.
     """
     map_source = resolve_map_source(perception, map_source)
     scenarios = check_run(scenarios, episodes=episodes, steps=steps, workers=workers, seed=seed)
@@ -524,6 +551,7 @@ def evaluate_closed_loop(
     modes = list(dict.fromkeys(parse_latency(m) for m in latencies)) or ["none"]
     env_kwargs = json.loads(json.dumps(dict(env_kwargs or {})))
     env_kwargs.pop("ego", None)  # the planner decides who drives
+    agent_modes = check_agent_modes(agents, env_kwargs)
     module = check_stack(resolved, perception, map_source)  # every file read and checked before any work
     predictor_fps = {name: component_fingerprint(name, p) for name, p in resolved.items()}
     producers = {f"{pl}/{closed_loop_label(pred, perception, map_source)}":
@@ -537,19 +565,20 @@ def evaluate_closed_loop(
         done = {episode_key(r): r for r in records}
         traces_dir = str(out_dir / "traces") if traces else None
 
-        def task(scenario, i, planner, predictor, latency, ref=None):
+        def task(scenario, i, planner, predictor, latency, agents, ref=None):
             return ClosedLoopTask(scenario, i, seed + i, planner, predictor, latency, steps, env_kwargs, ref, sequential,
-                                  traces_dir, perception, map_source)
+                                  traces_dir, perception, map_source, agents)
 
         label = lambda pred: closed_loop_label(pred, perception, map_source)
 
         # Phase 1: the reference rollouts, whose progress the others are normalised by.
-        ref_tasks = [task(s, i, REFERENCE, REFERENCE_PREDICTOR, "none") for s in scenarios for i in range(episodes)
-                     if (s, seed + i, REFERENCE, REFERENCE_PREDICTOR, "none") not in done]
-        combos = [(name, pred, mode) for name, planner in plans.items() if name != REFERENCE
+        ref_key = lambda s, i, a: (s, seed + i, REFERENCE, REFERENCE_PREDICTOR, "none", a)
+        ref_tasks = [task(s, i, REFERENCE, REFERENCE_PREDICTOR, "none", a) for s in scenarios for i in range(episodes)
+                     for a in agent_modes if ref_key(s, i, a) not in done]
+        combos = [(name, pred, mode, a) for a in agent_modes for name, planner in plans.items() if name != REFERENCE
                   for pred in (order if planner.uses_forecasts else [NO_PREDICTOR])
                   for mode in (modes if planner.uses_forecasts and pred != NO_PREDICTOR else ["none"])]
-        key = lambda s, i, c: (s, seed + i, c[0], label(c[1]), c[2])
+        key = lambda s, i, c: (s, seed + i, c[0], label(c[1]), c[2], c[3])
         total = len(ref_tasks) + sum(1 for s in scenarios for i in range(episodes) for c in combos if key(s, i, c) not in done)
         job = Job(_episode_in_worker, {"predictors": resolved, "planners": plans}, checkpoint_files(perception),
                   EPISODE_RESOURCES, describe_closed_loop_episode)
@@ -564,8 +593,8 @@ def evaluate_closed_loop(
             tasks = []
             for s in scenarios:
                 for i in range(episodes):
-                    ref = done.get((s, seed + i, REFERENCE, REFERENCE_PREDICTOR, "none"))
                     for c in combos:
+                        ref = done.get(ref_key(s, i, c[3]))
                         if key(s, i, c) in done:
                             continue
                         if ref is None:
@@ -578,9 +607,10 @@ def evaluate_closed_loop(
                 records.append(new)
         bar.close()
         seeds = range(seed, seed + episodes)
-        wanted = {(REFERENCE, REFERENCE_PREDICTOR, "none"), *((c[0], label(c[1]), c[2]) for c in combos)}
+        wanted = {*((REFERENCE, REFERENCE_PREDICTOR, "none", a) for a in agent_modes),
+                  *((c[0], label(c[1]), c[2], c[3]) for c in combos)}
         ours = [r for r in records if r["scenario"] in scenarios and r["seed"] in seeds
-                and (r["planner"], r["predictor"], r["latency"]) in wanted]
+                and (r["planner"], r["predictor"], r["latency"], record_agents(r)) in wanted]
         summary = summarize_closed_loop(ours)
         write_closed_loop_summary(summary, out_dir)
     bar.raise_failures()
@@ -599,6 +629,9 @@ def add_closed_loop_arguments(parser: argparse.ArgumentParser) -> None:
                        help="comma-separated latency modes: none, measured, or milliseconds (e.g. none,300)")
     group.add_argument("--latency-ms", type=float, default=None,
                        help="shorthand for --latency none,<ms>: every stack with and without this fixed latency")
+    group.add_argument("--agents", type=comma_list, default=["reactive"],
+                       help="comma-separated modes of the other vehicles: reactive (IDM/MOBIL, nuPlan's CLS-R), "
+                            "non_reactive (the reference's rollout of the seed replayed, CLS-NR)")
     group.add_argument("--sequential", action="store_true",
                        help="a slow stack runs one forecast at a time (else it is pipelined: one per step)")
     group.add_argument("--traces", action="store_true", help="also save each episode's arrays under <out>/traces/")
@@ -630,6 +663,7 @@ def run_closed_loop_command(args) -> int:
         sequential=args.sequential, traces=args.traces, progress=not args.quiet, overwrite=getattr(args, "overwrite", False),
         backend=getattr(args, "backend", "local"), ray_address=getattr(args, "ray_address", None),
         perception=getattr(args, "perception", None), map_source=getattr(args, "map_source", None),
+        agents=getattr(args, "agents", ["reactive"]),
     )
     print(format_closed_loop_table(result.summary))
     print(f"results in {result.out_dir}/: results.jsonl, summary.json, summary.csv")
