@@ -59,6 +59,21 @@ OFF_ROAD_WINDOW_M, OFF_ROAD_RESOLUTION = 14.0, 0.1
 
 
 # ---------------------------------------------------------------------- per-step trace
+def lane_contains(lane, position: np.ndarray) -> bool:
+    """Whether the point lies on the lane's surface: within its width and between its ends.
+
+    highway-env's ``on_lane`` also counts a vehicle length beyond either end, so at every
+    joint of two consecutive lanes a point is "on" both: no junction at all."""
+    s, lateral = (float(v) for v in lane.local_coordinates(position))
+    return 0.0 <= s <= float(lane.length) and abs(lateral) <= float(lane.width_at(s)) / 2
+
+
+def roads_under(lanes: list[tuple[tuple, object]], position: np.ndarray) -> set[tuple]:
+    """The roads (start, end node) whose lanes the point lies on; two or more: a junction
+    (lanes of different roads overlapping, where the ego crosses or merges into traffic)."""
+    return {key[:2] for key, lane in lanes if lane_contains(lane, position)}
+
+
 class EgoTracer:
     """Reads, each step, what the closed-loop metrics need from the env into arrays.
 
@@ -90,7 +105,7 @@ class EgoTracer:
         dh = heading - float(lane.heading_at(s))
         length, ego_width = (float(v) for v in state.size[0])
         reach = abs(lat) + ego_width / 2 * abs(math.cos(dh)) + length / 2 * abs(math.sin(dh))
-        edges = {k[:2] for k, l in self._lanes if l.on_lane(pos)}
+        edges = roads_under(self._lanes, pos)
         # Past the end of a road that leads nowhere the ego has left the map, not the road.
         off_map = s > lane.length and not sim.road.network.graph.get(key[1])
         progress = 0.0

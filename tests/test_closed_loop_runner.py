@@ -165,3 +165,18 @@ def test_paired_difference_by_seed():
     # Pairs: A0 +0.5, A1 0, A2 -0.5 (B0 is NaN on x, A3 has no x): mean 0, sd 0.5, t(2) = 4.303.
     assert d.n_pairs == 3 and d.mean == pytest.approx(0.0)
     assert d.ci95 == pytest.approx(4.302653 * 0.5 / math.sqrt(3), rel=1e-5)
+
+
+def test_a_junction_is_where_lanes_of_two_roads_overlap_not_a_joint_of_consecutive_lanes():
+    from highway_env.road.lane import StraightLane
+
+    from bevenv.eval.closed_loop import lane_contains, roads_under
+
+    first, second = StraightLane([0, 0], [10, 0], width=4), StraightLane([10, 0], [20, 0], width=4)
+    crossing = StraightLane([15, -10], [15, 10], width=4)
+    lanes = [(("a", "b", 0), first), (("b", "c", 0), second), (("x", "y", 0), crossing)]
+    joint = np.array([12.0, 0.0])  # 2 m into the second lane: highway-env's on_lane counts the first too
+    assert first.on_lane(joint) and not lane_contains(first, joint)
+    assert roads_under(lanes, joint) == {("b", "c")}
+    assert roads_under(lanes, np.array([15.0, 1.0])) == {("b", "c"), ("x", "y")}  # the crossing: a junction
+    assert roads_under(lanes, np.array([5.0, 2.5])) == set()  # beside the road

@@ -31,7 +31,7 @@ class EpisodeTrace:
     others_present: np.ndarray  # (T, N) bool
     others_kind: np.ndarray  # (N,) int: 0 vehicle, 1 static object
     ego_multi_lane: np.ndarray  # (T,) bool: the ego's box straddles a lane boundary
-    ego_in_junction: np.ndarray  # (T,) bool: its centre lies on lanes of two or more roads
+    ego_in_junction: np.ndarray  # (T,) bool: its centre lies on the surface (within width and ends) of lanes of two or more roads
     corner_off_road: np.ndarray  # (T, 4) m: distance of each box corner from the drivable area (0 on it)
     lane_id: np.ndarray  # (T,) int: the lane the ego is assigned to, -1 when none
     lane_s: np.ndarray  # (T,) m: the ego's arc length along that lane
