@@ -234,3 +234,24 @@ def test_aged_forecast_is_moved_into_the_current_frame():
     m = frames.relative_pose(np.array([0.0, 0.0, 0.0]), np.array([2.0, 0.0, 0.0]))
     np.testing.assert_allclose(frames.apply(m, np.array([0.0, 10.0])), [0.0, 8.0])
     assert age_forecast(fc, np.zeros(3), np.zeros(3), age=30) is None  # older than its horizon
+
+
+def test_a_vehicle_crossing_the_path_blocks_it_by_half_its_length():
+    from bevenv.agents.planners.trajectory import AgentFutures, IDMParams, Path, blocking_leaders, extents_on_path
+
+    path = Path.from_points(np.stack([np.zeros(61), np.arange(61.0)], 1))  # straight ahead (+y), 60 m
+    t = np.arange(31)[:, None] * 0.1
+    crossing = np.array([-27.0, 20.0]) + t * [8.0, 0.0]  # across the path 20 m ahead, +x at 8 m/s: x = -3 m at 3 s
+    aligned = np.array([0.0, 30.0]) + t * [0.0, 5.0]  # ahead in the lane at 5 m/s
+    parked = np.repeat([[3.4, 40.0]], 31, axis=0)  # standing beside the lane
+    futures = AgentFutures(np.stack([crossing, aligned, parked]), np.array([[5.0, 2.0]] * 3), np.array([1, 2, 3]))
+    s, _ = path.project(futures.xy)
+    across, along = extents_on_path(path, futures, s)
+    np.testing.assert_allclose(across[:, 5], [2.5, 1.0, 1.0], atol=1e-9)  # crossing: L/2; aligned and still: W/2
+    np.testing.assert_allclose(along[:, 5], [2.0, 5.0, 5.0], atol=1e-9)
+    # Within the 3 s horizon the crossing car's centre comes to 3 m from the path: its nose is in the ego's
+    # corridor (1 + 2.5 + 0.3 m), though its centre never comes within the old centre-and-width rule's 2.3 m.
+    lead_s, lead_v, lead_len = blocking_leaders(path, futures, 0.0, 0.0, 2.0, IDMParams())
+    np.testing.assert_allclose(lead_s, [20.0, 30.0])
+    np.testing.assert_allclose(lead_len, [2.0, 5.0])
+    np.testing.assert_allclose(lead_v, [0.0, 5.0], atol=1e-9)

@@ -181,7 +181,8 @@ def blocking_leaders(path: Path, futures: AgentFutures, ego_s: float, ego_speed:
     if len(futures.xy) == 0:
         return np.zeros(0), np.zeros(0), np.zeros(0)
     s, dist = path.project(futures.xy)  # (N, T + 1)
-    on = dist < (ego_width + futures.size[:, 1, None]) / 2 + params.corridor_margin_m
+    across, along = extents_on_path(path, futures, s)
+    on = dist < ego_width / 2 + across + params.corridor_margin_m
     ahead = s > ego_s
     entering = on & ahead
     first = np.argmax(entering, axis=1)
@@ -195,7 +196,23 @@ def blocking_leaders(path: Path, futures: AgentFutures, ego_s: float, ego_speed:
     arrive_ego = (s_at - ego_s) / max(ego_speed, 1.0)
     later = first > 0
     blocks &= ~later | (arrive_agent < arrive_ego + params.yield_margin_s)
-    return s_at[blocks], np.maximum(v_along[blocks], 0.0), futures.size[blocks, 0]
+    return s_at[blocks], np.maximum(v_along[blocks], 0.0), along[n, first][blocks]
+
+
+def extents_on_path(path: Path, futures: AgentFutures, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, T + 1) each agent box's half extent across the path and full extent along it,
+    from its heading relative to the path where it is projected. A vehicle crossing the
+    path reaches into the ego's corridor by half its length, not half its width: with the
+    width alone the ego saw crossing traffic late and stopped with its nose in its lane.
+    Agents that stand still (no heading from their motion) count as aligned with the path."""
+    step = np.diff(futures.xy, axis=1)
+    moving = np.linalg.norm(step, axis=-1) > 1e-2  # above 0.1 m/s
+    moving = np.concatenate([moving[:, :1], moving], axis=1)
+    _, path_heading = path.sample(s)
+    relative = np.where(moving, futures.heading - path_heading, 0.0)
+    cos, sin = np.abs(np.cos(relative)), np.abs(np.sin(relative))
+    length, width = futures.size[:, 0, None], futures.size[:, 1, None]
+    return sin * length / 2 + cos * width / 2, cos * length + sin * width
 
 
 def idm_profile(speed: float, ego_s: float, ego_length: float, target_speed: float, leader_s: np.ndarray,
