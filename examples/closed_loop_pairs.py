@@ -1,0 +1,76 @@
+"""The closed-loop table of docs/closed_loop.md from a run folder's results.jsonl.
+
+    python examples/closed_loop_pairs.py runs/cl15_agents
+
+Prints one markdown row per scenario x planner x predictor x agents (mean ± 95% Student-t
+interval over episodes) and the paired differences the docs state (per (scenario, seed),
+:func:`bevenv.eval.closed_loop.paired_difference`), per scenario and pooled.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from bevenv.eval.closed_loop import load_closed_loop_records, paired_difference, summarize_closed_loop
+from bevenv.eval.runner import RESULTS_FILE, read_records
+
+COLUMNS = ("score", "collision", "at_fault_collision", "progress", "ttc_within_bound", "comfortable",
+           "drivable_area_compliance", "speed_limit_compliance")
+METRICS = ("score", "at_fault_collision", "collision", "progress", "ttc_within_bound")
+REFERENCE = {"planner": "reference"}
+PDM_LF = {"planner": "pdm", "predictor": "lane_following"}
+PDM_CV = {"planner": "pdm", "predictor": "constant_velocity"}
+COMPARISONS = (("pdm + lane_following - reference", PDM_LF, REFERENCE),
+               ("pdm: lane_following - constant_velocity", PDM_LF, PDM_CV))
+
+
+def cell(mean: float, ci: float) -> str:
+    return f"{mean:.2f}" if ci != ci else f"{mean:.2f} ± {ci:.2f}"
+
+
+def table(records: list[dict]) -> list[str]:
+    rows: dict[tuple, dict] = {}
+    for r in summarize_closed_loop(records):
+        rows.setdefault((r.scenario, r.planner, r.predictor, r.agents), {})[r.metric] = r
+    lines = ["| scenario | stack | agents | episodes | " + " | ".join(COLUMNS) + " |", "|" + "---|" * (len(COLUMNS) + 4)]
+    for (scenario, planner, predictor, agents), by in rows.items():
+        stack = planner if predictor == "-" else f"{planner} + {predictor}"
+        cells = [cell(by[c].mean, by[c].ci95) for c in COLUMNS]
+        lines.append(f"| {scenario} | {stack} | {agents} | {by['score'].n_episodes} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def differences(records: list[dict]) -> list[str]:
+    scenarios = list(dict.fromkeys(r["scenario"] for r in records))
+    modes = list(dict.fromkeys(r.get("agents", "reactive") for r in records))
+    lines = ["| difference | agents | scenario | pairs | " + " | ".join(METRICS) + " |", "|" + "---|" * (len(METRICS) + 4)]
+    for name, a, b in COMPARISONS:
+        for agents in modes:
+            for scope in [*([s] for s in scenarios), scenarios]:
+                diffs = [paired_difference(records, m, {**a, "agents": agents}, {**b, "agents": agents}, scope) for m in METRICS]
+                if diffs[0].n_pairs:
+                    where = scope[0] if len(scope) == 1 else "pooled"
+                    lines.append(f"| {name} | {agents} | {where} | {diffs[0].n_pairs} | "
+                                 + " | ".join(f"{d.mean:+.3f} ± {d.ci95:.3f}" for d in diffs) + " |")
+    modes_paired = [paired_difference(records, m, {**PDM_LF, "agents": "non_reactive"}, {**PDM_LF, "agents": "reactive"})
+                    for m in METRICS]
+    if modes_paired[0].n_pairs:
+        lines.append(f"| pdm + lane_following: non_reactive - reactive | both | pooled | {modes_paired[0].n_pairs} | "
+                     + " | ".join(f"{d.mean:+.3f} ± {d.ci95:.3f}" for d in modes_paired) + " |")
+    return lines
+
+
+def main(folder: str) -> None:
+    records, _ = read_records(Path(folder) / RESULTS_FILE)
+    steps = {r["max_steps"] for r in records}
+    if len(steps) != 1:
+        raise SystemExit(f"{folder} mixes episode lengths {sorted(steps)}")
+    records = load_closed_loop_records(Path(folder) / RESULTS_FILE, steps.pop(), records[0]["env_kwargs"],
+                                       records[0].get("sequential", False))
+    print("\n".join(table(records)), "\n")
+    print("\n".join(differences(records)))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
