@@ -241,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     bb = sub.add_parser("bench-backend", help="episodes/min of the local and the Ray backend at 1 and 2 workers, side by side")
     bb.add_argument("--scenarios", type=comma_list, default=["Roundabout"])
     bb.add_argument("--predictors", type=comma_list, default=["constant_velocity"])
-    bb.add_argument("--episodes", type=int, default=8, help="per scenario and run")
+    bb.add_argument("--episodes", type=int, default=24, help="per scenario and run (long enough for a steady window)")
     bb.add_argument("--steps", type=int, default=100)
     bb.add_argument("--workers", type=count_list, default=[1, 2], help="comma-separated worker counts")
     bb.add_argument("--repeats", type=int, default=3, help="runs of every configuration (medians reported)")

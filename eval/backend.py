@@ -217,6 +217,16 @@ def _import_ray():
     return ray
 
 
+RAY_OPTIONS: Mapping[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+
+
+def start_local_ray(cpus: int) -> None:
+    """Start a local Ray of ``cpus`` CPUs for this process (``ray.shutdown()`` stops it)."""
+    import ray
+
+    ray.init(address="local", num_cpus=cpus, **RAY_OPTIONS)
+
+
 class RayBackend:
     """One Ray task per task. ``address``: a cluster to join (``host:port``, or ``auto``
     for one started on this machine with ``ray start``); with ``None`` (the default) a
@@ -236,16 +246,15 @@ class RayBackend:
 
         if ray.is_initialized():
             return self
-        options = {"log_to_driver": False, "include_dashboard": False}
         if self.address is None:
             try:
-                ray.init(address="auto", **options)
+                ray.init(address="auto", **RAY_OPTIONS)
             except ConnectionError:
-                ray.init(address="local", num_cpus=self.workers, **options)
+                start_local_ray(self.workers)
                 self._started = True
         else:
             try:
-                ray.init(address=self.address, **options)
+                ray.init(address=self.address, **RAY_OPTIONS)
             except ConnectionError as err:
                 raise ValueError(f"no Ray cluster at --ray-address {self.address} ({err}); "
                                  "start one with `ray start --head`, or leave --ray-address out") from None

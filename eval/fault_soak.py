@@ -23,7 +23,7 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-from .backend import RayBackend
+from .backend import RayBackend, start_local_ray
 from .runner import RESULTS_FILE, _episode_in_worker, evaluate
 
 TASK_TITLE = f"ray::{_episode_in_worker.__name__}"
@@ -98,7 +98,7 @@ def soak(runs: int, episodes: int = 6, steps: int = 60, seed: int = 0) -> list[S
         start = time.perf_counter()
         reference = {_key(r): _strip(r) for r in evaluate(scenarios, predictors, out=Path(tmp) / "local", **settings).records}
         half_run_s = (time.perf_counter() - start) / 2  # about a 2-worker run's length
-        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+        start_local_ray(2)
         raylet = _raylet_pid()
         out = []
         for k in range(2 * runs):  # until ``runs`` runs had a worker killed (a run can end before its kill is due)

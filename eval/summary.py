@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Iterable
 
 import numpy as np
-from scipy import stats
 
 from ..atomic import write_csv_atomic, write_json_atomic
 from .forecasting import PROTOCOLS
@@ -43,6 +42,8 @@ def mean_ci95(values: Iterable[float]) -> tuple[float, float]:
         return math.nan, math.nan
     if len(v) == 1:
         return float(v[0]), math.nan
+    from scipy import stats  # here, not at the top: workers import this module (through the runner) but never summarise
+
     half = stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v))
     return float(v.mean()), float(half)
 

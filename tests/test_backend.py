@@ -99,7 +99,7 @@ def ray_cluster():
 
     for module in (sys.modules[__name__], backend_tasks):  # workers need not import tests/
         cloudpickle.register_pickle_by_value(module)
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    backend_module.start_local_ray(2)
     yield backend_module.RayBackend()
     ray.shutdown()
 
