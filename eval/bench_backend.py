@@ -146,13 +146,16 @@ def _timed_run(bench: BackendBench, name: str, workers: int, run) -> None:
 
 def run_backend_bench(scenarios: Sequence[str], predictors: Sequence[str], *, episodes: int, steps: int,
                       workers: Sequence[int] = (1, 2), repeats: int = 3, seed: int = 0, env_kwargs=None) -> BackendBench:
+    import ray
+
     total = episodes * len(scenarios)
     if total < 2 * max(workers) + 2:
         raise ValueError(f"--episodes: {total} episodes per run leave no steady window at {max(workers)} workers; "
                          f"give at least {2 * max(workers) + 2} (a few times that for a stable rate)")
     settings = (f"scenarios {','.join(scenarios)}, predictors {','.join(predictors)}, {total} episodes of {steps} steps "
                 f"per run, seed {seed}, workers {','.join(map(str, workers))}, {repeats} repeats; {os.cpu_count()} CPUs "
-                f"({platform.processor() or platform.machine()}), OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}")
+                f"({platform.processor() or platform.machine()}), OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, "
+                f"Ray {ray.__version__}")
     bench = BackendBench(total, settings)
     with tempfile.TemporaryDirectory() as tmp:
         counter = iter(range(10**9))
