@@ -37,13 +37,23 @@ def test_the_signalled_branch_comes_first(signal, first):
 def test_a_branch_that_only_curves_less_the_other_way_is_not_promoted():
     """Roundabout seed 2000000, step 45, track 3 (ego frame, rounded): signalling its exit
     (right) on the ring, lane following's modes curve left around the ring (leftward
-    shifts 29.3, 23.8, 22.9) or take the exit (-17.1, -17.9) or go straight (0.0). The exit
-    comes first, not the ring mode that curves least."""
+    shifts 29.3, 23.8, 22.9) or take the exit (-17.1, and -17.9 at probability 0) or go
+    straight (0.0). The exit comes first, not the ring mode that curves least."""
     t = np.linspace(0, 1, FUTURE_STEPS)[:, None]
     ends = np.array([[-29.3, 15.0], [17.1, 34.0], [0.0, 40.0], [-23.8, 21.0], [17.9, 34.5], [-22.9, 17.0]])
     probs = np.array([[0.554, 0.139, 0.03, 0.0, 0.0, 0.277]])
     f = promote_signalled(Forecast(np.array([3]), (t[None] * ends[:, None])[None], probs), np.array([RIGHT]), np.zeros((1, 2)), np.array([np.pi / 2]))
     np.testing.assert_allclose(f.trajectories[0, 0, -1], [17.1, 34.0])
+
+
+def test_an_exit_straight_ahead_beats_a_ring_mode_curving_less():
+    """Roundabout seed 2000011, step 63, track 4: signalling right at its exit, which runs on
+    straight ahead (leftward shift 0.0) while the ring curves left (28.2, 21.5)."""
+    t = np.linspace(0, 1, FUTURE_STEPS)[:, None]
+    ends = np.array([[-28.2, 20.0], [0.0, 40.0], [-30.1, 18.0], [-26.8, 21.0], [-21.5, 25.0], [-23.4, 24.0]])
+    probs = np.array([[0.452, 0.322, 0.0, 0.0, 0.226, 0.0]])
+    f = promote_signalled(Forecast(np.array([4]), (t[None] * ends[:, None])[None], probs), np.array([RIGHT]), np.zeros((1, 2)), np.array([np.pi / 2]))
+    np.testing.assert_allclose(f.trajectories[0, 0, -1], [0.0, 40.0])
 
 
 def test_a_first_choice_already_going_the_signalled_way_stays():

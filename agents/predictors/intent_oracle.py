@@ -2,13 +2,13 @@
 
 It reads the ground-truth turn indicators (``PredictionInputs.signals``, from the world
 state: exactly what the lamps show, never-signalling and late drivers included) and runs
-lane following on the given map. For a target signalling left or right whose
-lane-following first choice does not already go that way, it promotes the most probable
-mode that ends at least SIGNALLED_SHIFT metres to that side of the target's heading line,
-and that much further than the first choice: the branch into the signalled lane, junction
-arm or roundabout exit. That mode becomes the first, with PROMOTED_PROBABILITY; the others
-keep their order and share the rest. Targets not signalling, already going the signalled
-way, or with no such branch, keep lane following's forecast.
+lane following on the given map. For a target signalling left or right it promotes, among
+the modes lane following gives any probability, the one that ends furthest to that side
+(measured across the target's heading), if it ends at least SIGNALLED_SHIFT metres further
+that way than lane following's own first choice: the branch into the signalled lane,
+junction arm or roundabout exit. That mode becomes the first, with PROMOTED_PROBABILITY;
+the others keep their order and share the rest. Targets not signalling, or whose first
+choice already goes furthest that way, keep lane following's forecast.
 
 It is an upper bound on what the cues can give a predictor that sees them through the
 cameras, not a predictor for deployment: it needs the simulator's ground truth.
@@ -42,14 +42,15 @@ def promote_signalled(forecast: Forecast, signal: np.ndarray, xy: np.ndarray, ya
     shift = leftward_shift(traj, xy, yaw) * side[:, None]  # towards the signalled side
     for i in np.flatnonzero(side != 0):
         order = np.argsort(-prob[i], kind="stable")
-        # Lane following's own first choice when it already goes the signalled way; else its
-        # most probable mode that does. (Only "further that way than the first choice" would
-        # pick, for a driver signalling its roundabout exit, a ring continuation that merely
-        # curves less the other way.)
-        toward = [j for j in order if shift[i, j] >= SIGNALLED_SHIFT and shift[i, j] - shift[i, order[0]] >= SIGNALLED_SHIFT]
-        if shift[i, order[0]] >= SIGNALLED_SHIFT or not toward:
+        # The branch furthest the signalled way among those lane following believes in at all
+        # (probability > 0; its zero-probability fillers are spreads, not branches). The most
+        # probable of those "further that way than the first choice" would pick, for a driver
+        # signalling its roundabout exit, a ring continuation that merely curves less the
+        # other way.
+        candidates = [j for j in order if prob[i, j] > 0]
+        best = max(candidates, key=lambda j: shift[i, j])
+        if shift[i, best] - shift[i, order[0]] < SIGNALLED_SHIFT:
             continue
-        best = toward[0]
         rest = [j for j in order if j != best]
         others = prob[i, rest]
         share = others / others.sum() if others.sum() > 0 else np.full(len(rest), 1.0 / len(rest))
