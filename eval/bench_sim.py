@@ -152,8 +152,10 @@ RENDER_BENCH_ZONES = 5.0  # zones per km: Highway's zones come into view often
 @dataclass(frozen=True)
 class RenderBenchRow:
     variant: str
-    median_ms: float  # all frames
-    zone_median_ms: float  # the frames with a work zone in view
+    median_ms: float  # wall clock, all frames
+    zone_median_ms: float  # wall clock, the frames with a work zone in view
+    cpu_ms: float  # this thread's CPU time, all frames (a shared machine's preemption left out)
+    zone_cpu_ms: float
     frames: int
     zone_frames: int
 
@@ -165,6 +167,7 @@ def run_render_bench(steps: int = 200, seed: int = 0) -> list[RenderBenchRow]:
     before lamps and zones), with lamps, and with lamps and the zones' drums and barriers."""
     env = BevEnv("Highway", ego="autopilot", work_zones=RENDER_BENCH_ZONES)
     times = {name: [] for name in RENDER_VARIANTS}
+    cpu = {name: [] for name in RENDER_VARIANTS}
     in_view = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -182,23 +185,28 @@ def run_render_bench(steps: int = 200, seed: int = 0) -> list[RenderBenchRow]:
             in_view.append(bool(len(parts)) and float(np.linalg.norm(parts - state.xy[0], axis=1).min()) < env.config.view_distance)
             for k in range(len(RENDER_VARIANTS)):
                 name = RENDER_VARIANTS[(step + k) % len(RENDER_VARIANTS)]
-                start = time.perf_counter()
+                start, start_cpu = time.perf_counter(), time.thread_time()
                 env._renderer.render(env._canvas, state.xy[0], state.heading[0], variants[name])
                 times[name].append((time.perf_counter() - start) * 1e3)
+                cpu[name].append((time.thread_time() - start_cpu) * 1e3)
     env.close()
     zoned = np.array(in_view)
-    return [RenderBenchRow(name, float(np.median(v)), float(np.median(np.array(v)[zoned])) if zoned.any() else float("nan"),
-                           len(v), int(zoned.sum())) for name, v in times.items()]
+    median = lambda v, rows: float(np.median(np.array(v)[rows])) if rows.any() else float("nan")
+    every = np.ones(len(zoned), bool)
+    return [RenderBenchRow(name, median(times[name], every), median(times[name], zoned), median(cpu[name], every), median(cpu[name], zoned),
+                           len(zoned), int(zoned.sum())) for name in RENDER_VARIANTS]
 
 
 def format_render_bench(rows: list[RenderBenchRow]) -> str:
     (w, h) = DEFAULT_IMAGE_SIZE
     base = rows[0]
-    head = f"{'six views ' + f'{w}x{h}':<22}{'median ms':>10}{'ratio':>8} | {'zone in view':>12}{'ratio':>8}"
+    head = (f"{'six views ' + f'{w}x{h}':<16}{'wall ms':>9}{'ratio':>7} {'zone in view':>13}{'ratio':>7} |"
+            f"{'CPU ms':>8}{'ratio':>7} {'zone in view':>13}{'ratio':>7}")
     lines = [head, "-" * len(head)]
     for r in rows:
-        lines.append(f"{r.variant:<22}{r.median_ms:>10.2f}{r.median_ms / base.median_ms:>7.2f}x | {r.zone_median_ms:>12.2f}{r.zone_median_ms / base.zone_median_ms:>7.2f}x")
+        lines.append(f"{r.variant:<16}{r.median_ms:>9.2f}{r.median_ms / base.median_ms:>6.2f}x {r.zone_median_ms:>13.2f}{r.zone_median_ms / base.zone_median_ms:>6.2f}x |"
+                     f"{r.cpu_ms:>8.2f}{r.cpu_ms / base.cpu_ms:>6.2f}x {r.zone_cpu_ms:>13.2f}{r.zone_cpu_ms / base.zone_cpu_ms:>6.2f}x")
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     lines.append(f"Highway, ego on autopilot, {RENDER_BENCH_ZONES:g} work zones per km; renderer alone, medians over {base.frames} frames "
-                 f"({base.zone_frames} with a zone in view), variants in rotating order on the same frames; load average {load}")
+                 f"({base.zone_frames} with a zone in view), variants in rotating order on the same frames; CPU ms: the thread's CPU time; load average {load}")
     return "\n".join(lines)

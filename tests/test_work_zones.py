@@ -278,5 +278,5 @@ def test_render_bench_times_every_variant_on_the_same_frames():
 
     rows = run_render_bench(steps=3)
     assert [r.variant for r in rows] == list(RENDER_VARIANTS)
-    assert all(r.frames == 3 and r.median_ms > 0 for r in rows)
+    assert all(r.frames == 3 and r.median_ms > 0 and r.cpu_ms > 0 for r in rows)
     assert "load average" in format_render_bench(rows)
