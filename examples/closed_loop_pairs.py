@@ -53,11 +53,13 @@ def differences(records: list[dict]) -> list[str]:
                     where = scope[0] if len(scope) == 1 else "pooled"
                     lines.append(f"| {name} | {agents} | {where} | {diffs[0].n_pairs} | "
                                  + " | ".join(f"{d.mean:+.3f} ± {d.ci95:.3f}" for d in diffs) + " |")
-    modes_paired = [paired_difference(records, m, {**PDM_LF, "agents": "non_reactive"}, {**PDM_LF, "agents": "reactive"})
-                    for m in METRICS]
-    if modes_paired[0].n_pairs:
-        lines.append(f"| pdm + lane_following: non_reactive - reactive | both | pooled | {modes_paired[0].n_pairs} | "
-                     + " | ".join(f"{d.mean:+.3f} ± {d.ci95:.3f}" for d in modes_paired) + " |")
+    for scope in [*([s] for s in scenarios), scenarios]:
+        diffs = [paired_difference(records, m, {**PDM_LF, "agents": "non_reactive"}, {**PDM_LF, "agents": "reactive"}, scope)
+                 for m in METRICS]
+        if diffs[0].n_pairs:
+            where = scope[0] if len(scope) == 1 else "pooled"
+            lines.append(f"| pdm + lane_following: non_reactive - reactive | both | {where} | {diffs[0].n_pairs} | "
+                         + " | ".join(f"{d.mean:+.3f} ± {d.ci95:.3f}" for d in diffs) + " |")
     return lines
 
 
