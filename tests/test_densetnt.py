@@ -1,6 +1,7 @@
 """The DenseTNT-style predictor: shapes, goal candidates and NMS by hand, invariance, the
 setups' inputs, training (loss goes down, resumes exactly) and the predictor contract."""
 
+import json
 import math
 
 import numpy as np
@@ -189,6 +190,29 @@ def test_a_tiny_training_run_lowers_the_loss(pred_data, tmp_path):
     assert after["total"] < 0.9 * before["total"], (before, after)
 
 
+def test_validated_training_keeps_the_best_by_validation_as_best_pt_and_it_loads_as_densetnt(pred_data, tmp_path):
+    from bevenv.eval.prediction_table import score_episodes
+
+    root, _, _ = pred_data
+    samples = load_setup_samples(root, None, "gt-map")
+    opts = PredictorTrainOptions(max_epochs=6, batch_size=1, lr=3e-3, warmup=1, eval_every=1, patience=2)
+    summary = train_densetnt(small("gt-map"), samples, tmp_path / "run", opts, val_samples=samples, progress=False)
+    history = summary["validation"]
+    values = [h["val_minFDE6"] for h in history]
+    best_at = values.index(min(values))
+    assert len(values) >= 3 and summary["best_val_minFDE6"] == min(values)
+    assert summary["best_step"] == history[best_at]["step"] and summary["num_val_samples"] == len(samples)
+    assert summary["stopped_early"] == (len(values) - 1 - best_at >= 2)  # patience 2, counted by hand
+    best = torch.load(summary["best_checkpoint"], weights_only=True)
+    assert best["step"] == summary["best_step"] and "optimizer" not in best
+    # paper-table's scorer through the densetnt:PATH predictor gives best.pt the validation's number
+    predictor = make_predictor(f"densetnt:{summary['best_checkpoint']}")
+    episodes = score_episodes(predictor, samples)["all"]
+    assert sum(e["minFDE_6"] for e in episodes) / sum(e["n"] for e in episodes) == pytest.approx(min(values), rel=1e-5)
+    assert export_densetnt(tmp_path / "run", tmp_path / "best16.pt") and \
+        torch.load(tmp_path / "best16.pt", weights_only=True)["step"] == summary["best_step"]  # a validated run exports best.pt
+
+
 def test_training_resumes_to_the_same_weights_and_the_predictor_keeps_the_contract(pred_data, tmp_path):
     root, features, cfg_map = pred_data
     samples = load_setup_samples(root, features, "bev-vertices")
@@ -223,6 +247,10 @@ def test_train_predictor_cli_trains_densetnt_and_keeps_hivt_the_default(pred_dat
     assert cli.main([*args, "--model", "densetnt", "--embed-dim", "16", "--out", str(tmp_path / "d"),
                      "--export", str(tmp_path / "d.pt")]) == 0
     assert make_predictor("densetnt", checkpoint=tmp_path / "d.pt").cfg.hidden == 16
+    assert cli.main([*args, "--model", "densetnt", "--embed-dim", "16", "--val-data", str(root), "--max-epochs", "1", "--eval-every", "1",
+                     "--out", str(tmp_path / "v")]) == 0  # the convergence rule: validated, best.pt kept
+    summary = json.loads((tmp_path / "v" / "summary.json").read_text())
+    assert len(summary["validation"]) == summary["steps"] and make_predictor(f"densetnt:{tmp_path / 'v' / 'best.pt'}").cfg.hidden == 16
     assert cli.main([*args, "--embed-dim", "16", "--out", str(tmp_path / "h"), "--export", str(tmp_path / "h.pt")]) == 0
     assert make_predictor("hivt", checkpoint=tmp_path / "h.pt").cfg.setup == "gt-map"
     assert cli.main([*args, "--model", "densetnt", "--setup", "bev", "--out", str(tmp_path / "x")]) == 2

@@ -11,7 +11,7 @@ def add_train_arguments(parser) -> None:
 
 def train_command(args) -> int:
     from ...perception.features import read_feature_manifest
-    from ..hivt.cli import train_and_export, with_bev_grid
+    from ..hivt.cli import load_val_samples, train_and_export, with_bev_grid
     from .config import DenseTntConfig, paper_training
     from .data import load_setup_samples
     from .train import export_densetnt, train_densetnt
@@ -27,4 +27,5 @@ def train_command(args) -> int:
     samples = load_setup_samples(args.data, features, args.setup, progress=not args.quiet)
     if cfg.uses_bev:
         cfg = with_bev_grid(cfg, samples)
-    return train_and_export(args, cfg, samples, features, train_densetnt, export_densetnt)
+    val_samples = load_val_samples(args, features, load_setup_samples)
+    return train_and_export(args, cfg, samples, features, train_densetnt, export_densetnt, val_samples=val_samples)

@@ -36,10 +36,11 @@ def training_targets(sample: Sample) -> np.ndarray:
     return sample.train_mask & sample.future_valid[:, -1]
 
 
-def training_scene(sample: Sample, cfg: DenseTntConfig) -> dict:
+def training_scene(sample: Sample, cfg: DenseTntConfig, agents: np.ndarray | None = None) -> dict:
+    """The scene of a sample, its targets ``agents`` (default: :func:`training_targets`)."""
     vmap = sample.vmap
     return scene_from_arrays(
         sample.agents, vmap.points, vmap.classes, vmap.laplace_scale if cfg.setup == "unc" else None,
-        training_targets(sample), cfg.goal_points, bev=sample.bev if cfg.uses_bev else None,
+        training_targets(sample) if agents is None else agents, cfg.goal_points, bev=sample.bev if cfg.uses_bev else None,
         future=sample.future, future_valid=sample.future_valid,
     )

@@ -18,10 +18,10 @@ from .config import BEV_FRAMES, FEATURE_SETUPS, MAX_EPOCHS, PATIENCE, SETUPS
 TRAIN_HELP = """Train the HiVT- or DenseTNT-style predictor for one map setup on a prediction dataset.
 
 The progress bar and <out>/log.csv report samples/s (training steps only). With --val-data
-(hivt) the run follows the convergence rule: it is scored on the validation split every
+(either model) the run follows the convergence rule: it is scored on the validation split every
 --eval-every steps (default: once per epoch) by minFDE_6 over the scored agents, as
 paper-table scores; <out>/best.pt is the best-by-validation checkpoint (loadable as
-hivt:PATH); it stops after --patience validations without a new best, or at --max-epochs
+hivt:PATH or densetnt:PATH); it stops after --patience validations without a new best, or at --max-epochs
 (the cosine schedule's length; without it, --steps). <out>/summary.json records epochs,
 best_step, best_epoch, best_val_minFDE6, stopped_early and samples_per_second.
 """
@@ -55,12 +55,17 @@ def train_and_export(args, cfg, samples, features, train, export, **train_kwargs
     return 0
 
 
+def load_val_samples(args, features, load) -> list | None:
+    """``--val-data``'s samples by ``load`` (a model's loader), its features DIR/features/<the --features folder's name>."""
+    if not args.val_data:
+        return None
+    val_features = Path(args.val_data) / "features" / Path(features).name if features is not None else None
+    return load(args.val_data, val_features, args.setup, progress=not args.quiet)
+
+
 def _cmd_train(args) -> int:
     if args.model == "densetnt":
         from ..densetnt.cli import train_command
-
-        if args.val_data:
-            raise ValueError("--val-data (the convergence rule) is for --model hivt only")
 
         return train_command(args)
     from .config import HivtConfig
@@ -69,10 +74,7 @@ def _cmd_train(args) -> int:
 
     features = args.features if args.setup in FEATURE_SETUPS else None
     samples = load_samples(args.data, features, args.setup, progress=not args.quiet)
-    val_samples = None
-    if args.val_data:
-        val_features = Path(args.val_data) / "features" / Path(features).name if features is not None else None
-        val_samples = load_samples(args.val_data, val_features, args.setup, progress=not args.quiet)
+    val_samples = load_val_samples(args, features, load_samples)
     cfg = HivtConfig(setup=args.setup, embed_dim=args.embed_dim, patch=tuple(args.patch), bev_frame=args.bev_frame)
     if args.setup == "bev":
         cfg = with_bev_grid(cfg, samples)
@@ -111,7 +113,7 @@ def add_commands(sub) -> None:
     tr.add_argument("--data", required=True, help="a `bevenv generate --stride 1` dataset folder")
     tr.add_argument("--features", default=None, help=f"its `bevenv cache-features` folder (setups {', '.join(FEATURE_SETUPS)})")
     tr.add_argument("--val-data", default=None, metavar="DIR",
-                    help="hivt: a validation dataset (its features are read from DIR/features/<model>, <model> the --features folder's name)")
+                    help="a validation dataset (the convergence rule; its features are read from DIR/features/<model>, <model> the --features folder's name)")
     tr.add_argument("--out", required=True, help="run folder: checkpoint.pt, best.pt (with --val-data), log.csv, summary.json")
     tr.add_argument("--steps", type=int, default=1000, help="the run's length when --max-epochs is not given")
     tr.add_argument("--max-epochs", type=float, default=None,
