@@ -17,11 +17,16 @@ from typing import Sequence
 
 import numpy as np
 
-from .prediction_table import ALL_SCENARIOS, METRICS, ROWS, TablePlan
+from .prediction_table import ALL_SCENARIOS, METRICS, ROWS, TABLE_ROWS, TablePlan, not_run
 from .stats import BootstrapDifference, bootstrap_mean, paired_bootstrap
 
 REFERENCE_LABELS = {"constant_velocity": "constant velocity", "lane_following": "lane following (GT map)"}
 PAPER_BEV_VS_BASELINE = {"maptr": -16.8, "streammapnet": -10.0}  # % minFDE_6, HiVT on nuScenes (the paper's anchor)
+# % minFDE_6, DenseTNT on nuScenes (the paper's anchors): strategy 2 with MapTR, strategy 3 with StreamMapNet
+PAPER_DENSETNT_VS_BASELINE = {("maptr", "densetnt-bev-vertices"): -29.0, ("streammapnet", "densetnt-bev-agents"): -20.0}
+DENSETNT_PAIRS = (("densetnt-bev-vertices", "densetnt-baseline"), ("densetnt-bev-agents", "densetnt-baseline"),
+                  ("densetnt-unc", "densetnt-baseline"))
+GT_ROWS = {"hivt": "gt-map", "densetnt": "densetnt-gt-map"}  # each predictor's rows are compared with its own gt-map
 TEMPORAL_MAP_MODELS = ("maptr", "streammapnet")
 HEADLINE = "minFDE_6"
 METHOD_LINK = "prediction.md#the-paper-table-how-it-is-built"
@@ -105,7 +110,7 @@ def format_rows(results: dict, references: dict, protocol: str) -> str:
     lines = [f"| map model | row | seeds | epochs run/best per seed | {' | '.join(METRICS)} |",
              "|---|---|---|---|" + "---|" * len(METRICS)]
     for config, row, side in table_sides(results, references):
-        trained = row in ROWS
+        trained = row in TABLE_ROWS
         cells = [_mean_std(seed_means(side.records, protocol, ALL_SCENARIOS, m)) for m in METRICS]
         lines.append(f"| {config} | {row} | {len(side.records) if trained else '—'} | {_epochs(side.records) if trained else '—'} | "
                      + " | ".join(cells) + " |")
@@ -114,17 +119,21 @@ def format_rows(results: dict, references: dict, protocol: str) -> str:
 
 def comparisons(results: dict, references: dict) -> list[tuple[Side, Side]]:
     """Every "A vs B" the table states: each map-model row vs that model's ``baseline``,
-    ``bev`` vs ``unc``, ``bev-agent`` vs ``bev``, and every row (and reference) vs ``gt-map``."""
+    ``bev`` vs ``unc``, ``bev-agent`` vs ``bev``, DenseTNT's strategies 2 and 3 (and ``unc``) vs its
+    ``baseline``, and every row vs its predictor's ``gt-map`` (the references vs each ``gt-map``)."""
     sides = {(config, row): side for config, row, side in table_sides(results, references)}
     pairs = []
     configs = sorted({c for c, _ in sides if c != "—"}, key=[c for c, _ in sides].index)
     for config in configs:
-        for a, b in (("unc", "baseline"), ("bev", "baseline"), ("bev-agent", "baseline"), ("bev", "unc"), ("bev-agent", "bev")):
+        for a, b in (("unc", "baseline"), ("bev", "baseline"), ("bev-agent", "baseline"), ("bev", "unc"), ("bev-agent", "bev"),
+                     *DENSETNT_PAIRS):
             if (config, a) in sides and (config, b) in sides:
                 pairs.append((sides[(config, a)], sides[(config, b)]))
-    gt = sides.get(("—", "gt-map"))
-    if gt is not None:
-        pairs += [(side, gt) for key, side in sides.items() if key != ("—", "gt-map")]
+    for predictor, gt_row in GT_ROWS.items():
+        gt = sides.get(("—", gt_row))
+        if gt is not None:
+            pairs += [(side, gt) for (config, row), side in sides.items()
+                      if row != gt_row and (row not in TABLE_ROWS or TABLE_ROWS[row].predictor == predictor)]
     return pairs
 
 
@@ -163,7 +172,7 @@ def target_checks(results: dict, references: dict, scenarios: Sequence[str]) -> 
             lines.append(f"- gt-map vs lane following, {s} minFDE_6: {format_difference(d)} (target <= -25%) — "
                          f"{_verdict(d.percent.value <= -25)}")
         camera = [(float(np.mean(seed_means(side.records, "all", ALL_SCENARIOS, HEADLINE))), side)
-                  for (config, row), side in sides.items() if row in ROWS and ROWS[row].needs_map_model]
+                  for (config, row), side in sides.items() if row in ROWS and ROWS[row].needs_map_model]  # HiVT's
         if camera:
             _, best = min(camera, key=lambda t: t[0])
             d = compare(best, gt, "all", ALL_SCENARIOS, HEADLINE)
@@ -178,6 +187,26 @@ def target_checks(results: dict, references: dict, scenarios: Sequence[str]) -> 
             d = compare(sides[(config, "bev")], sides[(config, "baseline")], "all", ALL_SCENARIOS, HEADLINE)
             lines.append(f"- {config} bev vs baseline, minFDE_6: {format_difference(d)} "
                          f"(the paper's anchor: {PAPER_BEV_VS_BASELINE[config]:+.1f}%)")
+    return lines + densetnt_target_checks(sides, scenarios)
+
+
+def densetnt_target_checks(sides: dict, scenarios: Sequence[str]) -> list[str]:
+    """DenseTNT's targets: its gt-map beats lane following on every scenario; strategies 2 and 3 vs baseline."""
+    lines = []
+    gt, lane = sides.get(("—", "densetnt-gt-map")), sides[("—", REFERENCE_LABELS["lane_following"])]
+    if gt is not None:
+        for s in scenarios:
+            d = compare(gt, lane, "all", s, HEADLINE)
+            lines.append(f"- densetnt-gt-map vs lane following, {s} minFDE_6: {format_difference(d)} "
+                         f"(target: better, interval below 0) — {_verdict(d.absolute.high < 0)}")
+    configs = sorted({c for c, _ in sides if c != "—"})
+    for config in configs:
+        for strategy, label in (("densetnt-bev-vertices", "strategy 2"), ("densetnt-bev-agents", "strategy 3")):
+            if (config, strategy) in sides and (config, "densetnt-baseline") in sides:
+                d = compare(sides[(config, strategy)], sides[(config, "densetnt-baseline")], "all", ALL_SCENARIOS, HEADLINE)
+                anchor = PAPER_DENSETNT_VS_BASELINE.get((config, strategy))
+                lines.append(f"- {config} {strategy} ({label}) vs densetnt-baseline, minFDE_6: {format_difference(d)}"
+                             + (f" (the paper's anchor: {anchor:+.1f}%)" if anchor is not None else ""))
     return lines
 
 
@@ -206,6 +235,15 @@ def format_curve(points: dict) -> str:
     return "\n".join(lines)
 
 
+def _predictors_text(plan: TablePlan) -> str:
+    """The predictors of the plan's rows, as the page's opening names them."""
+    hivt = "HiVT-style predictor (embedding 64)"
+    if not any(TABLE_ROWS[r].predictor == "densetnt" for r in plan.rows):
+        return hivt
+    return (f"{hivt} and DenseTNT-style predictor (hidden 64; rows `densetnt-*`, see"
+            " [densetnt.md](densetnt.md)) each")
+
+
 def _options_text(plan: TablePlan) -> str:
     return ", ".join(f"{k}={v}" for k, v in sorted(plan.options.items())) or "the trainer's defaults"
 
@@ -224,12 +262,13 @@ def write_markdown(results: dict, references: dict, plan: TablePlan, path: str |
         command,
         "```",
         "",
-        f"HiVT-style predictor (embedding 64) trained on `{plan.train}`"
+        f"{_predictors_text(plan)} trained on `{plan.train}`"
         + (f", validated on `{plan.val}`" if plan.val else "") + f", scored on the held-out `{plan.test}`"
         " (the same frames and agents for every row: full 2 s history, full 3 s future, inside the 60 m x 30 m"
         f" perception range). K = 6; MR at 2 m. {plan.seeds} training seed(s) per row: mean ± std over seeds.",
         "",
         f"**Training rule, the same for every row**: {convergence or 'a fixed budget'} (options: {_options_text(plan)}).",
+        *[f"Not run: {note}." for note in not_run(plan)],
         "The epochs column gives, per seed, the epochs run / the epoch of the best validation checkpoint"
         " (the one scored); `*` marks a run the patience stopped.",
         "",

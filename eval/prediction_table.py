@@ -2,8 +2,10 @@
 
 A *row* is a predictor setup (:data:`ROWS`): ``none`` (history only), ``gt-map`` (the
 privileged map), and per map model ``baseline``, ``unc``, ``bev`` and ``bev-agent`` (``bev``
-over windows in each agent's frame). Each (map model, row, seed) *run* trains the HiVT-style
-predictor on the training split with the convergence rule of ``train-predictor`` (until the
+over windows in each agent's frame). The DenseTNT-style predictor's rows (:data:`DENSETNT_ROWS`,
+``densetnt-<setup>``: gt-map, baseline, unc, bev-vertices = strategy 2, bev-agents = strategy 3,
+the latter for StreamMapNet only) are built when asked for (``--predictors hivt,densetnt``).
+Each (map model, row, seed) *run* trains its predictor on the training split with the convergence rule of ``train-predictor`` (until the
 validation minFDE_6 stops improving; the best checkpoint by validation, never by test) and
 scores it on the held-out split, on exactly the same frames and agents as the training-free
 references (constant velocity, lane following on the GT map). The learning curve adds runs
@@ -43,6 +45,7 @@ from ..predictor import Predictor, make_predictor, validate_forecast
 from .backend import Backend, Job, Progress, Resources, as_backend
 from .forecasting import PROTOCOLS
 from .metrics import open_loop_metrics
+from ..agents.predictors.densetnt.config import DenseTntConfig
 from ..agents.predictors.hivt.config import FEATURE_SETUPS, MAX_EPOCHS, PATIENCE, HivtConfig
 from .provenance import component_fingerprint, differences, file_sha256, producer
 
@@ -53,30 +56,57 @@ REFERENCES = ("constant_velocity", "lane_following")  # training-free, scored wi
 NO_MAP_MODEL = "no-map-model"  # the folder of the rows that read no map model's output
 
 
+PREDICTORS = ("hivt", "densetnt")
+
+
 @dataclass(frozen=True)
 class Row:
-    """A table row: the predictor's setup and the config fields it changes."""
+    """A table row: the predictor, its setup and the config fields it changes; ``map_models``
+    the only map models it is run for (empty: every one)."""
 
     name: str
     setup: str
     overrides: tuple[tuple[str, object], ...] = ()
+    predictor: str = "hivt"
+    map_models: tuple[str, ...] = ()
 
     @property
     def needs_map_model(self) -> bool:
-        return self.setup in FEATURE_SETUPS
+        return self.setup in FEATURE_SETUPS if self.predictor == "hivt" else self.setup != "gt-map"
+
+    def runs_for(self, config: str) -> bool:
+        return not self.map_models or config in self.map_models
 
 
 ROWS = {r.name: r for r in (Row("gt-map", "gt-map"), Row("none", "none"), Row("baseline", "baseline"), Row("bev", "bev"),
                             Row("unc", "unc"), Row("bev-agent", "bev", (("bev_frame", "agent"),)))}  # training priority
+# strategy 3 replaces the agents by attention over a temporal BEV: only StreamMapNet's is one (the paper's Table 2)
+DENSETNT_ROWS = {r.name: r for r in (Row(f"densetnt-{setup}", setup, predictor="densetnt",
+                                         map_models=("streammapnet",) if setup == "bev-agents" else ())
+                                     for setup in ("gt-map", "baseline", "bev-vertices", "bev-agents", "unc"))}
+TABLE_ROWS = {**ROWS, **DENSETNT_ROWS}
 CURVE_ROWS = ("gt-map", "baseline", "bev")
 CURVE_FRACTIONS = (1 / 16, 1 / 4, 1 / 2)  # and 1: the table's own runs
 
 
 def check_rows(names) -> tuple[str, ...]:
-    unknown = [n for n in names if n not in ROWS]
+    unknown = [n for n in names if n not in TABLE_ROWS]
     if unknown:
-        raise ValueError(f"unknown table rows {unknown}; accepted: {list(ROWS)}")
+        raise ValueError(f"unknown table rows {unknown}; accepted: {list(TABLE_ROWS)}")
     return tuple(names)
+
+
+def rows_of(predictors, rows=None) -> tuple[str, ...]:
+    """The rows of ``--predictors`` (``rows``: a choice among them; default every one of theirs)."""
+    unknown = [p for p in predictors if p not in PREDICTORS]
+    if unknown:
+        raise ValueError(f"unknown table predictors {unknown}; accepted: {list(PREDICTORS)}")
+    if rows is None:
+        return tuple(name for name, row in TABLE_ROWS.items() if row.predictor in predictors)
+    other = [n for n in check_rows(rows) if TABLE_ROWS[n].predictor not in predictors]
+    if other:
+        raise ValueError(f"rows {other} are another predictor's than --predictors {','.join(predictors)}: add it there")
+    return tuple(rows)
 
 
 @dataclass(frozen=True)
@@ -119,10 +149,11 @@ def fraction_label(fraction: float) -> str:
 
 
 def plan_runs(plan: TablePlan) -> list[Run]:
-    """Every run, the rows in :data:`ROWS` order (the order they are trained), then the curve."""
+    """Every run, the rows in :data:`TABLE_ROWS` order (the order they are trained), then the curve."""
     runs = []
-    for name in (n for n in ROWS if n in plan.rows):
-        configs = plan.configs if ROWS[name].needs_map_model else (None,)
+    for name in (n for n in TABLE_ROWS if n in plan.rows):
+        row = TABLE_ROWS[name]
+        configs = [c for c in plan.configs if row.runs_for(c)] if row.needs_map_model else [None]
         runs += [Run(c, name, s) for c in configs for s in range(plan.seeds)]
     if plan.curve_config is not None:
         for f in sorted(plan.curve_fractions, reverse=True):
@@ -130,6 +161,14 @@ def plan_runs(plan: TablePlan) -> list[Run]:
                 config = plan.curve_config if ROWS[name].needs_map_model else None
                 runs += [Run(config, name, s, f) for s in range(plan.curve_seeds)]
     return runs
+
+
+def not_run(plan: TablePlan) -> list[str]:
+    """A note for each (map model, row) of the plan left out because the row is only for other map models."""
+    return [f"{config} {name}: not run ({name} is for {', '.join(TABLE_ROWS[name].map_models)} only: "
+            "the map model with a temporal BEV)"
+            for name in plan.rows for config in plan.configs
+            if TABLE_ROWS[name].needs_map_model and not TABLE_ROWS[name].runs_for(config)]
 
 
 def run_dir_of(plan: TablePlan, run: Run) -> Path:
@@ -207,15 +246,23 @@ def _roots(plan: TablePlan) -> dict[str, str]:
 def run_producer(plan: TablePlan, run: Run) -> dict:
     """The fingerprint of a run: bevenv, the predictor's code, the row, the data and feature
     manifests, the training options and the share of the training data."""
-    from ..agents.predictors.hivt.model import HivtModel
-
-    row = ROWS[run.row]
+    row = TABLE_ROWS[run.row]
     data = {k: _manifest_sha(v) for k, v in _roots(plan).items()}
     if row.needs_map_model:
         data.update({f"{k} features": _manifest_sha(_features(v, run.config)) for k, v in _roots(plan).items()})
-    return producer({"row": row.name, "setup": row.setup, **dict(row.overrides), **component_fingerprint("hivt", HivtModel(HivtConfig()))},
+    return producer({"row": row.name, "setup": row.setup, **dict(row.overrides), **_model_fingerprint(row.predictor)},
                     data=data, options=dict(plan.options), threads=plan.threads, fraction=run.fraction,
                     scorer=file_sha256(inspect.getsourcefile(open_loop_metrics)))
+
+
+def _model_fingerprint(predictor: str) -> dict:
+    if predictor == "densetnt":
+        from ..agents.predictors.densetnt.model import DenseTntModel
+
+        return component_fingerprint("densetnt", DenseTntModel(DenseTntConfig()))
+    from ..agents.predictors.hivt.model import HivtModel
+
+    return component_fingerprint("hivt", HivtModel(HivtConfig()))
 
 
 def reference_producer(plan: TablePlan) -> dict:
@@ -241,21 +288,34 @@ def refuse_stale(stale: dict[str, list[str]]) -> None:
 
 # ---------------------------------------------------------------------- training and scoring runs
 def row_config(row: Row, train_samples: list):
-    """The HiVT config of a row, sized to the samples' BEV grid where it reads one."""
-    cfg = HivtConfig(setup=row.setup, **dict(row.overrides))
-    if row.setup == "bev":
-        channels, rows, cols = next(s.bev for s in train_samples).shape
-        cfg = replace(cfg, bev_channels=int(channels), bev_size=(int(rows), int(cols)))
-    return cfg
+    """The predictor config of a row, sized to the samples' BEV grid where it reads one."""
+    from ..agents.predictors.hivt.cli import with_bev_grid
+
+    cfg = (DenseTntConfig if row.predictor == "densetnt" else HivtConfig)(setup=row.setup, **dict(row.overrides))
+    return with_bev_grid(cfg, train_samples) if cfg.uses_bev else cfg
+
+
+def _trainer(predictor: str):
+    """(load samples, train, the predictor that scores a checkpoint) of a table predictor."""
+    if predictor == "densetnt":
+        from ..agents.predictors.densetnt.data import load_setup_samples
+        from ..agents.predictors.densetnt.predictor import DenseTntPredictor
+        from ..agents.predictors.densetnt.train import train_densetnt
+
+        return load_setup_samples, train_densetnt, DenseTntPredictor
+    from ..agents.predictors.hivt.data import load_samples
+    from ..agents.predictors.hivt.predictor import HivtPredictor
+    from ..agents.predictors.hivt.train import train_predictor
+
+    return load_samples, train_predictor, HivtPredictor
 
 
 def _train_and_score(plan: TablePlan, run: Run, run_dir: Path, progress: bool) -> dict:
     """Train (resuming what ``run_dir`` holds) and score one run; returns its record."""
-    from ..agents.predictors.hivt.data import load_samples
-    from ..agents.predictors.hivt.predictor import HivtPredictor
-    from ..agents.predictors.hivt.train import PredictorTrainOptions, train_predictor
+    from ..agents.predictors.hivt.train import PredictorTrainOptions
 
-    row = ROWS[run.row]
+    row = TABLE_ROWS[run.row]
+    load_samples, train_predictor, scoring_predictor = _trainer(row.predictor)
     features = lambda root: _features(root, run.config) if row.needs_map_model else None
     train = training_subset(load_samples(plan.train, features(plan.train), row.setup, progress=progress), run.fraction)
     val = load_samples(plan.val, features(plan.val), row.setup) if plan.val else None
@@ -267,7 +327,7 @@ def _train_and_score(plan: TablePlan, run: Run, run_dir: Path, progress: bool) -
     del train, val
     checkpoint = Path(summary.get("best_checkpoint") or run_dir / "checkpoint.pt")
     test = load_samples(plan.test, features(plan.test), row.setup)
-    episodes = score_episodes(HivtPredictor(checkpoint), test, progress=progress, desc=describe_run(run))
+    episodes = score_episodes(scoring_predictor(checkpoint), test, progress=progress, desc=describe_run(run))
     return {**asdict(run), "setup": row.setup, "train": summary, "checkpoint": str(checkpoint),
             "checkpoint_sha256": file_sha256(checkpoint), "episodes": episodes}
 
@@ -408,7 +468,11 @@ def add_paper_table_arguments(table) -> None:
     table.add_argument("--test", default="data/pred_test", help="held-out split (with features/<config>/)")
     table.add_argument("--configs", type=comma_list, default=["maptr", "maptrv2", "maptrv2-cl", "streammapnet"],
                        help="map models (each needs features/<config>/ in every split)")
-    table.add_argument("--rows", type=comma_list, default=list(ROWS), help=f"table rows, of {', '.join(ROWS)}")
+    table.add_argument("--predictors", type=comma_list, default=["hivt"],
+                       help=f"the predictors whose rows are built, of {', '.join(PREDICTORS)} (densetnt: its rows "
+                            f"{', '.join(DENSETNT_ROWS)}, the last for streammapnet only)")
+    table.add_argument("--rows", type=comma_list, default=None,
+                       help=f"table rows (default: every row of --predictors), of {', '.join(TABLE_ROWS)}")
     table.add_argument("--seeds", type=int, default=3, help="training seeds per row")
     table.add_argument("--curve-config", default=None,
                        help="map model of the learning curve (default: the first of --configs; 'off' for no curve)")
@@ -451,7 +515,7 @@ def training_rule(args) -> tuple[dict, str]:
 def plan_from_args(args) -> TablePlan:
     curve = None if args.curve_config == "off" or not (args.curve_config or args.configs) else (args.curve_config or args.configs[0])
     return TablePlan(train=args.train, val=args.val, test=args.test, configs=tuple(args.configs),
-                     rows=check_rows(args.rows), seeds=args.seeds, out=args.out, options=training_rule(args)[0],
+                     rows=rows_of(args.predictors, args.rows), seeds=args.seeds, out=args.out, options=training_rule(args)[0],
                      threads=args.threads,
                      curve_config=curve, curve_fractions=tuple(_fraction(f) for f in args.curve_fractions),
                      curve_seeds=args.curve_seeds)
@@ -463,6 +527,8 @@ def run_paper_table_command(args) -> int:
     from .prediction_report import curve_points, format_comparisons, format_rows, write_markdown
 
     plan = plan_from_args(args)
+    for note in not_run(plan):
+        print(f"paper-table: {note}", file=sys.stderr)
     references = run_reference(plan, progress=not args.quiet, overwrite=args.overwrite)
     results = build(plan, progress=not args.quiet, train=not args.report, workers=args.workers, backend=args.backend,
                     ray_address=args.ray_address, overwrite=args.overwrite)

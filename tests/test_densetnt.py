@@ -257,3 +257,33 @@ def test_train_predictor_cli_trains_densetnt_and_keeps_hivt_the_default(pred_dat
     assert cli.main([*args, "--model", "densetnt", "--paper", "--lr", "0.5", "--out", str(tmp_path / "p")]) == 0
     paper = torch.load(tmp_path / "p" / "checkpoint.pt", weights_only=True)
     assert paper["config"]["hidden"] == 128 and (paper["train"]["lr"], paper["train"]["weight_decay"]) == (1e-3, 1e-2)
+
+
+def test_the_table_builds_densetnt_rows_end_to_end_and_resumes(pred_data, tmp_path):
+    from bevenv.eval.prediction_table import DENSETNT_ROWS
+
+    root, features, _ = pred_data
+    data = tmp_path / "data"  # the tiny dataset, its map model's features under streammapnet's name (strategy 3's)
+    (data / "features").mkdir(parents=True)
+    for path in root.iterdir():
+        if path.suffix in (".npz", ".json"):
+            (data / path.name).symlink_to(path)
+    (data / "features" / "streammapnet").symlink_to(features, target_is_directory=True)
+    out = tmp_path / "table"
+    args = ["paper-table", "--train", str(data), "--val", str(data), "--test", str(data), "--configs", "streammapnet",
+            "--predictors", "densetnt", "--seeds", "1", "--curve-config", "off", "--max-epochs", "1", "--patience", "1",
+            "--out", str(out), "--doc", str(tmp_path / "table.md"), "--quiet"]
+    assert cli.main(args) == 0
+    page = (tmp_path / "table.md").read_text()
+    for row in ("densetnt-baseline", "densetnt-unc", "densetnt-bev-vertices", "densetnt-bev-agents"):
+        assert f"| streammapnet | {row} | 1 |" in page
+    assert "| — | densetnt-gt-map | 1 |" in page and "| gt-map |" not in page  # no HiVT row without hivt in --predictors
+    assert "| streammapnet densetnt-bev-vertices | streammapnet densetnt-baseline |" in page
+    assert "| streammapnet densetnt-bev-agents | streammapnet densetnt-baseline |" in page
+    assert {p.name for p in (out / "streammapnet").iterdir()} | {p.name for p in (out / "no-map-model").iterdir()} == set(DENSETNT_ROWS)
+    record = json.loads((out / "streammapnet" / "densetnt-bev-agents" / "seed0" / "scores.json").read_text())
+    assert record["checkpoint"].endswith("best.pt") and record["producer"]["predictor"]["spec"] == "densetnt"
+    assert record["train"]["best_step"] is not None and record["train"]["setup"] == "bev-agents"
+    assert make_predictor(f"densetnt:{record['checkpoint']}").cfg.setup == "bev-agents"
+    done = {p: p.stat().st_mtime_ns for p in out.rglob("scores.json")}
+    assert cli.main(args) == 0 and {p: p.stat().st_mtime_ns for p in out.rglob("scores.json")} == done  # resumed: nothing redone

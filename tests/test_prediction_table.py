@@ -196,3 +196,60 @@ def test_report_reads_finished_runs_and_refuses_another_producers(tmp_path):
     plan2 = TablePlan(**{**plan.__dict__, "options": {"steps": 4}})
     with pytest.raises(ValueError, match="options.steps: 3 -> 4"):
         build(plan2, progress=False, train=False)
+
+
+def test_densetnt_rows_are_opt_in_and_leave_hivt_runs_their_folders_and_producers(tmp_path):
+    import argparse
+
+    from bevenv.eval.prediction_table import (DENSETNT_ROWS, add_paper_table_arguments, not_run, plan_from_args,
+                                              rows_of, run_producer)
+
+    parser = argparse.ArgumentParser()
+    add_paper_table_arguments(parser)
+    splits = [f"--{n}={fake_split(tmp_path, n)}" for n in ("train", "val", "test")]
+    args = lambda *more: parser.parse_args([*splits, "--configs", "maptr,streammapnet", "--out", str(tmp_path / "t"), *more])
+    hivt, both = plan_from_args(args()), plan_from_args(args("--predictors", "hivt,densetnt"))
+    assert hivt.rows == tuple(ROWS) and both.rows == (*ROWS, *DENSETNT_ROWS)  # the default: HiVT's rows, as before
+    for n in ("train", "val", "test"):  # fake_split made streammapnet's; maptr's for the producers of its runs
+        (tmp_path / n / "features" / "maptr").mkdir(exist_ok=True)
+        (tmp_path / n / "features" / "maptr" / "manifest.json").write_text(json.dumps({"config": "maptr"}))
+    hivt_runs = plan_runs(hivt)
+    densetnt_runs = [r for r in plan_runs(both) if r.row in DENSETNT_ROWS]
+    assert [r for r in plan_runs(both) if r.row in ROWS] == hivt_runs
+    for run in hivt_runs:  # the same folder and the same producer with or without the option
+        assert run_dir_of(both, run) == run_dir_of(hivt, run) and run_producer(both, run) == run_producer(hivt, run)
+        assert run_producer(hivt, run)["predictor"]["spec"] == "hivt"
+    assert {run_dir_of(both, r) for r in densetnt_runs}.isdisjoint(run_dir_of(hivt, r) for r in hivt_runs)
+    assert {run_producer(both, r)["predictor"]["spec"] for r in densetnt_runs} == {"densetnt"}
+    # per map model: baseline, unc, bev-vertices; bev-agents (strategy 3) for streammapnet only, said so
+    per_model = lambda c: {r.row for r in densetnt_runs if r.config == c}
+    assert per_model("maptr") == {"densetnt-baseline", "densetnt-unc", "densetnt-bev-vertices"}
+    assert per_model("streammapnet") == per_model("maptr") | {"densetnt-bev-agents"}
+    assert per_model(None) == {"densetnt-gt-map"} and len(densetnt_runs) == 3 * 8
+    assert not_run(both) == ["maptr densetnt-bev-agents: not run (densetnt-bev-agents is for streammapnet only: "
+                             "the map model with a temporal BEV)"] and not_run(hivt) == []
+    assert rows_of(["densetnt"], ["densetnt-gt-map"]) == ("densetnt-gt-map",)
+    with pytest.raises(ValueError, match="another predictor's than --predictors hivt"):
+        rows_of(["hivt"], ["bev", "densetnt-bev-vertices"])
+    with pytest.raises(ValueError, match="unknown table predictors.*accepted"):
+        rows_of(["hivt", "tnt"])
+
+
+def test_densetnt_strategies_are_compared_with_its_own_baseline_and_gt_map():
+    results, references = fixture_results()
+    results[(1.0, None, "densetnt-gt-map")] = [record("densetnt-gt-map", s, (2.0, 2.0, 2.0)) for s in range(3)]
+    results[(1.0, "streammapnet", "densetnt-baseline")] = [record("densetnt-baseline", s, (4.0, 4.0, 4.0)) for s in range(3)]
+    results[(1.0, "streammapnet", "densetnt-bev-agents")] = [record("densetnt-bev-agents", s, (3.2, 3.2, 3.2)) for s in range(3)]
+    lines = report.format_comparisons(results, references, "all").splitlines()
+    pair = lambda a, b: [line for line in lines if line.startswith(f"| {a} | {b} |")]
+    # 3.2 against 4.0 on every agent of every seed: -20 % exactly, the interval a point
+    assert "**-20.0% [-20.0, -20.0]**" in pair("streammapnet densetnt-bev-agents", "streammapnet densetnt-baseline")[0]
+    assert "**+100.0% [+100.0, +100.0]**" in pair("streammapnet densetnt-baseline", "densetnt-gt-map")[0]
+    assert pair("lane following (GT map)", "densetnt-gt-map") and not pair("streammapnet densetnt-baseline", "gt-map")
+    assert not pair("streammapnet bev", "densetnt-gt-map") and not pair("densetnt-gt-map", "gt-map")
+    checks = "\n".join(report.target_checks(results, references, ["Roundabout", "Town"]))
+    assert "densetnt-gt-map vs lane following, Town minFDE_6: **-50.0% [-50.0, -50.0]** (target: better, " \
+           "interval below 0) — met" in checks
+    assert "streammapnet densetnt-bev-agents (strategy 3) vs densetnt-baseline, minFDE_6: **-20.0% [-20.0, -20.0]** " \
+           "(the paper's anchor: -20.0%)" in checks
+    assert "best camera-only row (streammapnet bev)" in checks  # HiVT's rows only, as before
