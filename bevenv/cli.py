@@ -78,7 +78,7 @@ def _cmd_bench_stack(args) -> int:
 
     check_writable(args.out)
     rows = [run_stack_bench(c, args.data, scenes=args.scenes, warmup=args.warmup, threads=args.threads,
-                            progress=not args.quiet) for c in args.map_checkpoints]
+                            progress=not args.quiet, predictor=p) for c in args.map_checkpoints for p in args.predictors]
     print(format_stack_bench(rows))
     write_json_atomic(args.out, rows)
     print(f"rows: {args.out}; figure: {stack_figure(rows, args.figure)}")
@@ -233,6 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
     stack = sub.add_parser("bench-stack", help="the runtime claim: decode path vs direct (BEV) path, per stage, batch 1")
     stack.add_argument("--map-checkpoints", type=comma_list, default=["checkpoints/maptr.pt"], help="comma-separated map models")
     stack.add_argument("--data", default="data/pred_test", help="a `bevenv generate --stride 1` dataset: the scenes")
+    stack.add_argument("--predictors", type=comma_list, default=["hivt"],
+                       help="hivt (baseline vs bev) and/or densetnt (baseline vs bev-agents, both decoding the map): a row each")
     stack.add_argument("--scenes", type=int, default=100)
     stack.add_argument("--warmup", type=int, default=10)
     stack.add_argument("--threads", type=int, default=1)

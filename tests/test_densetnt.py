@@ -287,3 +287,19 @@ def test_the_table_builds_densetnt_rows_end_to_end_and_resumes(pred_data, tmp_pa
     assert make_predictor(f"densetnt:{record['checkpoint']}").cfg.setup == "bev-agents"
     done = {p: p.stat().st_mtime_ns for p in out.rglob("scores.json")}
     assert cli.main(args) == 0 and {p: p.stat().st_mtime_ns for p in out.rglob("scores.json")} == done  # resumed: nothing redone
+
+
+def test_bench_stack_times_densetnts_both_paths_and_its_direct_path_still_decodes_the_map(pred_data, tmp_path):
+    from bevenv.eval.bench_stack import format_stack_bench, run_stack_bench
+
+    root, _, _ = pred_data
+    row = run_stack_bench(str(root / "maptr-tiny.pt"), str(root), scenes=2, warmup=1, repeats=1, progress=False,
+                          predictor="densetnt")
+    med = row["median_ms"]
+    assert row["predictor"] == "densetnt" and med["direct"]["decode"] > 0.0 and med["decode"]["decode"] > 0.0  # goals need the map
+    assert row["speedup"] == pytest.approx(med["decode"]["total"] / med["direct"]["total"])
+    scaling = row["scaling"]
+    assert all(len(scaling["by_elements"][p]) == len(scaling["elements"]) for p in ("decode", "direct"))
+    assert "maptr" in format_stack_bench([row]) and " densetnt " in format_stack_bench([row])
+    with pytest.raises(ValueError, match="must be one of"):
+        run_stack_bench(str(root / "maptr-tiny.pt"), str(root), predictor="tnt")
