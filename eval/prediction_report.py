@@ -161,16 +161,21 @@ def _verdict(ok: bool) -> str:
     return "met" if ok else "MISSED"
 
 
+def _vs_lane_following(sides: dict, gt_row: str, scenarios: Sequence[str], target: str, met) -> list[str]:
+    """``gt_row`` against lane following, a line per scenario; ``met(difference)`` says whether ``target`` is."""
+    gt, lane = sides.get(("—", gt_row)), sides[("—", REFERENCE_LABELS["lane_following"])]
+    if gt is None:
+        return []
+    return [f"- {gt_row} vs lane following, {s} minFDE_6: {format_difference(d)} ({target}) — {_verdict(met(d))}"
+            for s in scenarios for d in [compare(gt, lane, "all", s, HEADLINE)]]
+
+
 def target_checks(results: dict, references: dict, scenarios: Sequence[str]) -> list[str]:
     """The issue's targets, each line saying met or missed with the numbers and intervals."""
     sides = {(config, row): side for config, row, side in table_sides(results, references)}
-    lines = []
-    gt, lane = sides.get(("—", "gt-map")), sides[("—", REFERENCE_LABELS["lane_following"])]
+    lines = _vs_lane_following(sides, "gt-map", scenarios, "target <= -25%", lambda d: d.percent.value <= -25)
+    gt = sides.get(("—", "gt-map"))
     if gt is not None:
-        for s in scenarios:
-            d = compare(gt, lane, "all", s, HEADLINE)
-            lines.append(f"- gt-map vs lane following, {s} minFDE_6: {format_difference(d)} (target <= -25%) — "
-                         f"{_verdict(d.percent.value <= -25)}")
         camera = [(float(np.mean(seed_means(side.records, "all", ALL_SCENARIOS, HEADLINE))), side)
                   for (config, row), side in sides.items() if row in ROWS and ROWS[row].needs_map_model]  # HiVT's
         if camera:
@@ -192,13 +197,8 @@ def target_checks(results: dict, references: dict, scenarios: Sequence[str]) -> 
 
 def densetnt_target_checks(sides: dict, scenarios: Sequence[str]) -> list[str]:
     """DenseTNT's targets: its gt-map beats lane following on every scenario; strategies 2 and 3 vs baseline."""
-    lines = []
-    gt, lane = sides.get(("—", "densetnt-gt-map")), sides[("—", REFERENCE_LABELS["lane_following"])]
-    if gt is not None:
-        for s in scenarios:
-            d = compare(gt, lane, "all", s, HEADLINE)
-            lines.append(f"- densetnt-gt-map vs lane following, {s} minFDE_6: {format_difference(d)} "
-                         f"(target: better, interval below 0) — {_verdict(d.absolute.high < 0)}")
+    lines = _vs_lane_following(sides, "densetnt-gt-map", scenarios, "target: better, interval below 0",
+                               lambda d: d.absolute.high < 0)
     configs = sorted({c for c, _ in sides if c != "—"})
     for config in configs:
         for strategy, label in (("densetnt-bev-vertices", "strategy 2"), ("densetnt-bev-agents", "strategy 3")):
