@@ -3,7 +3,8 @@
 Modules, in the order data flows: :mod:`.views` (one agent-centric view per target; VectorNet
 vectors), :mod:`.vectornet` (polyline subgraphs, global graph), :mod:`.goals` (dense goal
 candidates, NMS goal-set selection), :mod:`.decoder` (dense goal probability, trajectory
-completion), :mod:`.model`; then :mod:`.losses`, :mod:`.data`, :mod:`.train` and
+completion), :mod:`.model`; then :mod:`.losses`, :mod:`.data`, :mod:`.validation` (the
+convergence rule's metric), :mod:`.train` and
 :mod:`.predictor` (the registered ``densetnt`` predictor, ``densetnt:PATH`` on command lines).
 HiVT's package provides the scene container, the data loading, the agent-BEV attention
 (strategy 3 reuses strategy 1's module) and the training loop. Importing this package
