@@ -5,9 +5,9 @@ privileged map), and per map model ``baseline``, ``unc``, ``bev`` and ``bev-agen
 over windows in each agent's frame). The DenseTNT-style predictor's rows (:data:`DENSETNT_ROWS`,
 ``densetnt-<setup>``: gt-map, baseline, unc, bev-vertices = strategy 2, bev-agents = strategy 3,
 the latter for StreamMapNet only) are built when asked for (``--predictors hivt,densetnt``).
-Each (map model, row, seed) *run* trains its predictor on the training split with the convergence rule of ``train-predictor`` (until the
-validation minFDE_6 stops improving; the best checkpoint by validation, never by test) and
-scores it on the held-out split, on exactly the same frames and agents as the training-free
+Each (map model, row, seed) *run* trains its predictor on the training split with the
+convergence rule of ``train-predictor`` (until the validation minFDE_6 stops improving; the
+best checkpoint by validation, never by test) and scores it on the held-out split, on exactly the same frames and agents as the training-free
 references (constant velocity, lane following on the GT map). The learning curve adds runs
 on nested fractions of the training episodes (the same episodes for every row).
 
@@ -256,13 +256,15 @@ def run_producer(plan: TablePlan, run: Run) -> dict:
 
 
 def _model_fingerprint(predictor: str) -> dict:
-    if predictor == "densetnt":
-        from ..agents.predictors.densetnt.model import DenseTntModel
-
-        return component_fingerprint("densetnt", DenseTntModel(DenseTntConfig()))
     from ..agents.predictors.hivt.model import HivtModel
 
-    return component_fingerprint("hivt", HivtModel(HivtConfig()))
+    hivt = component_fingerprint("hivt", HivtModel(HivtConfig()))
+    if predictor == "hivt":
+        return hivt
+    from ..agents.predictors.densetnt.model import DenseTntModel
+
+    # DenseTNT trains and validates with HiVT's package (loop, scenes, agent-BEV attention): its code counts too
+    return {**component_fingerprint("densetnt", DenseTntModel(DenseTntConfig())), "hivt_source_sha256": hivt["source_sha256"]}
 
 
 def reference_producer(plan: TablePlan) -> dict:

@@ -220,7 +220,10 @@ def test_densetnt_rows_are_opt_in_and_leave_hivt_runs_their_folders_and_producer
         assert run_dir_of(both, run) == run_dir_of(hivt, run) and run_producer(both, run) == run_producer(hivt, run)
         assert run_producer(hivt, run)["predictor"]["spec"] == "hivt"
     assert {run_dir_of(both, r) for r in densetnt_runs}.isdisjoint(run_dir_of(hivt, r) for r in hivt_runs)
-    assert {run_producer(both, r)["predictor"]["spec"] for r in densetnt_runs} == {"densetnt"}
+    densetnt_producer = run_producer(both, densetnt_runs[0])["predictor"]
+    assert densetnt_producer["spec"] == "densetnt" and {run_producer(both, r)["predictor"]["spec"] for r in densetnt_runs} == {"densetnt"}
+    # DenseTNT's runs also name HiVT's code, which trains and validates them
+    assert densetnt_producer["hivt_source_sha256"] == run_producer(hivt, hivt_runs[0])["predictor"]["source_sha256"]
     # per map model: baseline, unc, bev-vertices; bev-agents (strategy 3) for streammapnet only, said so
     per_model = lambda c: {r.row for r in densetnt_runs if r.config == c}
     assert per_model("maptr") == {"densetnt-baseline", "densetnt-unc", "densetnt-bev-vertices"}
