@@ -472,7 +472,7 @@ def add_paper_table_arguments(table) -> None:
                        help="map models (each needs features/<config>/ in every split)")
     table.add_argument("--predictors", type=comma_list, default=["hivt"],
                        help=f"the predictors whose rows are built, of {', '.join(PREDICTORS)} (densetnt: its rows "
-                            f"{', '.join(DENSETNT_ROWS)}, the last for streammapnet only)")
+                            f"{', '.join(DENSETNT_ROWS)}; densetnt-bev-agents for streammapnet only)")
     table.add_argument("--rows", type=comma_list, default=None,
                        help=f"table rows (default: every row of --predictors), of {', '.join(TABLE_ROWS)}")
     table.add_argument("--seeds", type=int, default=3, help="training seeds per row")
