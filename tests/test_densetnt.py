@@ -1,6 +1,7 @@
 """The DenseTNT-style predictor: shapes, goal candidates and NMS by hand, invariance, the
 setups' inputs, training (loss goes down, resumes exactly) and the predictor contract."""
 
+import json
 import math
 
 import numpy as np
@@ -189,6 +190,29 @@ def test_a_tiny_training_run_lowers_the_loss(pred_data, tmp_path):
     assert after["total"] < 0.9 * before["total"], (before, after)
 
 
+def test_validated_training_keeps_the_best_by_validation_as_best_pt_and_it_loads_as_densetnt(pred_data, tmp_path):
+    from bevenv.eval.prediction_table import score_episodes
+
+    root, _, _ = pred_data
+    samples = load_setup_samples(root, None, "gt-map")
+    opts = PredictorTrainOptions(max_epochs=6, batch_size=1, lr=3e-3, warmup=1, eval_every=1, patience=2)
+    summary = train_densetnt(small("gt-map"), samples, tmp_path / "run", opts, val_samples=samples, progress=False)
+    history = summary["validation"]
+    values = [h["val_minFDE6"] for h in history]
+    best_at = values.index(min(values))
+    assert len(values) >= 3 and summary["best_val_minFDE6"] == min(values)
+    assert summary["best_step"] == history[best_at]["step"] and summary["num_val_samples"] == len(samples)
+    assert summary["stopped_early"] == (len(values) - 1 - best_at >= 2)  # patience 2, counted by hand
+    best = torch.load(summary["best_checkpoint"], weights_only=True)
+    assert best["step"] == summary["best_step"] and "optimizer" not in best
+    # paper-table's scorer through the densetnt:PATH predictor gives best.pt the validation's number
+    predictor = make_predictor(f"densetnt:{summary['best_checkpoint']}")
+    episodes = score_episodes(predictor, samples)["all"]
+    assert sum(e["minFDE_6"] for e in episodes) / sum(e["n"] for e in episodes) == pytest.approx(min(values), rel=1e-5)
+    assert export_densetnt(tmp_path / "run", tmp_path / "best16.pt") and \
+        torch.load(tmp_path / "best16.pt", weights_only=True)["step"] == summary["best_step"]  # a validated run exports best.pt
+
+
 def test_training_resumes_to_the_same_weights_and_the_predictor_keeps_the_contract(pred_data, tmp_path):
     root, features, cfg_map = pred_data
     samples = load_setup_samples(root, features, "bev-vertices")
@@ -223,9 +247,59 @@ def test_train_predictor_cli_trains_densetnt_and_keeps_hivt_the_default(pred_dat
     assert cli.main([*args, "--model", "densetnt", "--embed-dim", "16", "--out", str(tmp_path / "d"),
                      "--export", str(tmp_path / "d.pt")]) == 0
     assert make_predictor("densetnt", checkpoint=tmp_path / "d.pt").cfg.hidden == 16
+    assert cli.main([*args, "--model", "densetnt", "--embed-dim", "16", "--val-data", str(root), "--max-epochs", "1", "--eval-every", "1",
+                     "--out", str(tmp_path / "v")]) == 0  # the convergence rule: validated, best.pt kept
+    summary = json.loads((tmp_path / "v" / "summary.json").read_text())
+    assert len(summary["validation"]) == summary["steps"] and make_predictor(f"densetnt:{tmp_path / 'v' / 'best.pt'}").cfg.hidden == 16
     assert cli.main([*args, "--embed-dim", "16", "--out", str(tmp_path / "h"), "--export", str(tmp_path / "h.pt")]) == 0
     assert make_predictor("hivt", checkpoint=tmp_path / "h.pt").cfg.setup == "gt-map"
     assert cli.main([*args, "--model", "densetnt", "--setup", "bev", "--out", str(tmp_path / "x")]) == 2
     assert cli.main([*args, "--model", "densetnt", "--paper", "--lr", "0.5", "--out", str(tmp_path / "p")]) == 0
     paper = torch.load(tmp_path / "p" / "checkpoint.pt", weights_only=True)
     assert paper["config"]["hidden"] == 128 and (paper["train"]["lr"], paper["train"]["weight_decay"]) == (1e-3, 1e-2)
+
+
+def test_the_table_builds_densetnt_rows_end_to_end_and_resumes(pred_data, tmp_path):
+    from bevenv.eval.prediction_table import DENSETNT_ROWS
+
+    root, features, _ = pred_data
+    data = tmp_path / "data"  # the tiny dataset, its map model's features under streammapnet's name (strategy 3's)
+    (data / "features").mkdir(parents=True)
+    for path in root.iterdir():
+        if path.suffix in (".npz", ".json"):
+            (data / path.name).symlink_to(path)
+    (data / "features" / "streammapnet").symlink_to(features, target_is_directory=True)
+    out = tmp_path / "table"
+    args = ["paper-table", "--train", str(data), "--val", str(data), "--test", str(data), "--configs", "streammapnet",
+            "--predictors", "densetnt", "--seeds", "1", "--curve-config", "off", "--max-epochs", "1", "--patience", "1",
+            "--out", str(out), "--doc", str(tmp_path / "table.md"), "--quiet"]
+    assert cli.main(args) == 0
+    page = (tmp_path / "table.md").read_text()
+    for row in ("densetnt-baseline", "densetnt-unc", "densetnt-bev-vertices", "densetnt-bev-agents"):
+        assert f"| streammapnet | {row} | 1 |" in page
+    assert "| — | densetnt-gt-map | 1 |" in page and "| gt-map |" not in page  # no HiVT row without hivt in --predictors
+    assert "| streammapnet densetnt-bev-vertices | streammapnet densetnt-baseline |" in page
+    assert "| streammapnet densetnt-bev-agents | streammapnet densetnt-baseline |" in page
+    assert {p.name for p in (out / "streammapnet").iterdir()} | {p.name for p in (out / "no-map-model").iterdir()} == set(DENSETNT_ROWS)
+    record = json.loads((out / "streammapnet" / "densetnt-bev-agents" / "seed0" / "scores.json").read_text())
+    assert record["checkpoint"].endswith("best.pt") and record["producer"]["predictor"]["spec"] == "densetnt"
+    assert record["train"]["best_step"] is not None and record["train"]["setup"] == "bev-agents"
+    assert make_predictor(f"densetnt:{record['checkpoint']}").cfg.setup == "bev-agents"
+    done = {p: p.stat().st_mtime_ns for p in out.rglob("scores.json")}
+    assert cli.main(args) == 0 and {p: p.stat().st_mtime_ns for p in out.rglob("scores.json")} == done  # resumed: nothing redone
+
+
+def test_bench_stack_times_densetnts_both_paths_and_its_direct_path_still_decodes_the_map(pred_data, tmp_path):
+    from bevenv.eval.bench_stack import format_stack_bench, run_stack_bench
+
+    root, _, _ = pred_data
+    row = run_stack_bench(str(root / "maptr-tiny.pt"), str(root), scenes=2, warmup=1, repeats=1, progress=False,
+                          predictor="densetnt")
+    med = row["median_ms"]
+    assert row["predictor"] == "densetnt" and med["direct"]["decode"] > 0.0 and med["decode"]["decode"] > 0.0  # goals need the map
+    assert row["speedup"] == pytest.approx(med["decode"]["total"] / med["direct"]["total"])
+    scaling = row["scaling"]
+    assert all(len(scaling["by_elements"][p]) == len(scaling["elements"]) for p in ("decode", "direct"))
+    assert "maptr" in format_stack_bench([row]) and " densetnt " in format_stack_bench([row])
+    with pytest.raises(ValueError, match="must be one of"):
+        run_stack_bench(str(root / "maptr-tiny.pt"), str(root), predictor="tnt")
