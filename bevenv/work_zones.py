@@ -38,7 +38,7 @@ CONES, BARRIERS = 0, 1
 KIND_NAMES = ("cones", "barriers")
 ZONE_LENGTH = (40.0, 90.0)  # m, taper included
 TAPER = 12.0  # m: the drums leading across the lane
-TAPER_DRUMS = 5
+TAPER_DRUMS = 6
 END_MARGIN = 15.0  # m kept free at both ends of a lane
 EGO_CLEARANCE = (60.0, 1000.0)  # m from the ego's start: where zones may go
 ZONE_GAP = 30.0  # m between two zones on one road
@@ -56,9 +56,9 @@ ZONE_STREAM = 0x20AE  # the zone generator's key after the episode seed
 
 # What the cameras draw: (length, width, height) m.
 CONE_SIZE = (0.6, 0.6, 1.0)  # channelizer drums, as highway work zones use
-CONE_SPACING = 8.0
+CONE_SPACING = 5.0
 BARRIER_SIZE = (2.0, 0.35, 0.9)
-BARRIER_SPACING = 3.0
+BARRIER_SPACING = 2.6
 BOARD_STRIPES = 5  # boxes across the lane, alternating red and white
 BOARD_SIZE = (0.2, 1.1)  # depth, height
 EDGE_INSET = 0.3  # m inside the lane's edges

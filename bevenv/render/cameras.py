@@ -32,7 +32,6 @@ _FACES = ((0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7), (4, 5, 6, 7))
 _FACE_INDEX = np.array(_FACES)
 _FACE_SHADE = np.array([0.62, 0.72, 0.62, 0.9, 1.0])  # left, rear, right, front, top
 _EDGE_SHADE = 0.45
-_FLAT_SHADE = 0.9  # boxes drawn without outline, as one silhouette
 
 
 @dataclass(frozen=True)
@@ -46,9 +45,8 @@ class Boxes:
     height: np.ndarray  # (V,)
     colors: np.ndarray  # (V, 3) uint8
     lamps: np.ndarray | None = None  # (V, 3) bool: left indicator, right indicator, brake lit; None: no lamps
-    # (V,) bool: faces shaded and edges drawn darker (vehicles); small bright objects (drums,
-    # barriers) are drawn as one flat silhouette, or their few pixels would be mostly edge.
-    # None: every box outlined.
+    # (V,) bool: edges drawn darker (vehicles); small bright objects (drums, barriers) go
+    # without, or their few pixels would be mostly edge. None: every box.
     outlined: np.ndarray | None = None
 
     def take(self, rows) -> "Boxes":
@@ -219,10 +217,6 @@ class CameraRenderer:
 
     def _draw_box(self, cam: _CameraModel, img: np.ndarray, depth: np.ndarray | None, view: _BoxView,
                   owners: np.ndarray | None = None) -> None:
-        if not view.outlined and view.fixed_corners is not None and owners is None and depth is None:
-            # a small object (a drum, a barrier): one flat polygon, its silhouette, is enough
-            cv2.fillPoly(img, [cv2.convexHull(view.fixed_corners)], (view.color * _FLAT_SHADE).tolist(), cv2.LINE_AA, 3)
-            return
         faces = np.flatnonzero(view.front)
         if view.fixed_corners is not None:  # wholly in front of the camera: no clipping
             polygons = list(view.fixed_corners[_FACE_INDEX[faces]])
