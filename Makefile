@@ -41,7 +41,7 @@ MAP_MODELS := maptr maptrv2 maptrv2-cl streammapnet
 
 # The prediction datasets (each command resumes, so a second run costs nothing): episodes
 # per scenario, 200 steps; Town draws a new map of the dataset's split every episode
-# (docs/prediction.md, "Data": ~21,000 training samples over 200 Town maps).
+# (docs/prediction.md, "Data": 20,942 training samples, 200 Town maps; 8,565 scored test agents).
 PRED_DATA := $(BEVENV) generate --steps 200 --stride 1 --workers 2
 data/pred_test/manifest.json: | setup
 	$(PRED_DATA) --scenarios Roundabout,Intersection,TownTest --episodes 14,20,24 --split test --out data/pred_test
