@@ -101,22 +101,25 @@ def check_trajectory(trajectory, space_text: str = "") -> np.ndarray:
     return arr
 
 
+def _moved(trajectory: np.ndarray, points_matrix: np.ndarray, heading) -> np.ndarray:
+    out = np.array(trajectory, np.float64)
+    out[:, :2] = frames.apply(points_matrix, out[:, :2])
+    out[:, 2] = heading(out[:, 2])
+    return out
+
+
 def trajectory_to_world(trajectory: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
     """Ego-frame (x, y, heading, speed) rows into highway-env's world frame."""
     pose = np.asarray(ego_pose, np.float64)
-    out = np.array(trajectory, np.float64)
-    out[:, :2] = frames.apply(frames.ego_to_world_matrix(pose[:2], pose[2]), out[:, :2])
-    out[:, 2] = frames.ego_to_world_heading(out[:, 2], pose[2])
-    return out
+    return _moved(trajectory, frames.ego_to_world_matrix(pose[:2], pose[2]),
+                  lambda h: frames.ego_to_world_heading(h, pose[2]))
 
 
 def trajectory_to_ego(trajectory: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
     """World-frame rows into the ego frame at ``ego_pose`` (inverse of :func:`trajectory_to_world`)."""
     pose = np.asarray(ego_pose, np.float64)
-    out = np.array(trajectory, np.float64)
-    out[:, :2] = frames.apply(frames.world_to_ego_matrix(pose[:2], pose[2]), out[:, :2])
-    out[:, 2] = frames.world_to_ego_heading(out[:, 2], pose[2])
-    return out
+    return _moved(trajectory, frames.world_to_ego_matrix(pose[:2], pose[2]),
+                  lambda h: frames.world_to_ego_heading(h, pose[2]))
 
 
 # ---------------------------------------------------------------------- motion model
