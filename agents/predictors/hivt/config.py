@@ -31,8 +31,10 @@ FEATURE_SETUPS = ("baseline", "unc", "bev")  # the ones that read the map model'
 NUM_MAP_CLASSES = 4  # bevenv.types.MapClass
 # The convergence rule (train-predictor --val-data; docs/prediction.md, "Training"): cosine over
 # MAX_EPOCHS, validation minFDE_6 once per epoch, stop after PATIENCE epochs without a new best.
-MAX_EPOCHS = 40
-PATIENCE = 5
+# 12 epochs of the 20,942-sample training split are ~16,000 steps at batch 16 (the 2-core CPU's
+# budget: ~20 CPU minutes a gt-map run); a GPU user may pass --max-epochs 40 --patience 5.
+MAX_EPOCHS = 12
+PATIENCE = 4
 
 # Table 6 of the paper: (patch size in cells on its grid, MLP dim, depth, heads, head dim)
 PAPER_BEV_ATTENTION = {
