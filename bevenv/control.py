@@ -33,8 +33,13 @@ input held over a 1 s tracking horizon):
 **Limits** (:class:`ControlLimits`), applied to every command: |acceleration| <= 3.0 m/s^2,
 |steering angle| <= pi/3 rad and |steering rate| <= 0.5 rad/s (nuPlan's
 ``ILQRSolverParameters`` defaults; pi/3 is also its ``KinematicBicycleModel`` limit);
-|jerk| <= 3.0 m/s^3 (nuPlan's trackers have no jerk limit: bevenv keeps below its comfort
+|jerk| <= 2.0 m/s^3 (nuPlan's trackers have no jerk limit: bevenv keeps below its comfort
 bound on longitudinal jerk, 4.13 m/s^3, which a ramp at the bound itself would break). The speed never goes below zero (no reversing).
+
+**Stopping** (nuPlan's ``stopping_velocity`` rule): when both the speed and the plan's speed
+at the horizon are at most 0.2 m/s, the tracker brakes at 1 m/s^2 (reached within the jerk
+limit) until the ego stands still, a few steps; the LQR law alone only decays towards zero.
+nuPlan's stopping controller is proportional (``-0.5 v``), which decays too.
 """
 
 from __future__ import annotations
@@ -57,6 +62,8 @@ class ControlLimits:
     max_jerk: float = 2.0  # m/s^3, below nuPlan's comfort bound on longitudinal jerk (4.13)
     max_steering_angle: float = math.pi / 3  # rad, nuPlan max_steering_angle
     max_steering_rate: float = 0.5  # rad/s, nuPlan max_steering_angle_rate
+    stopping_speed: float = 0.2  # m/s, nuPlan LQRTracker stopping_velocity
+    stopping_deceleration: float = 1.0  # m/s^2 held (jerk-limited) until standstill below it
 
 
 @dataclass(frozen=True)
@@ -231,6 +238,11 @@ class LQRTracker:
         # argmin_a q_v (e_v + a T)^2 + q_s (e_s + a T^2 / 2)^2 + r a^2
         accel = -(2 * g.q_speed * horizon * e_v + g.q_position * horizon**2 * e_s) / (
             2 * g.q_speed * horizon**2 + g.q_position * horizon**4 / 2 + 2 * g.r_accel)
+        # The LQR law is linear in the speed error, so a stop would only decay towards zero
+        # (0.05 m/s after 4 s from 6 m/s); below the stopping speed, with a plan that stands
+        # still at the horizon, brake the rest of the way instead (nuPlan's stopping rule).
+        stopping = (state.speed <= lim.stopping_speed) & (v_ref <= lim.stopping_speed)
+        accel = np.where(stopping, -lim.stopping_deceleration, accel)
         step = lim.max_jerk * self.dt
         accel = np.clip(accel, state.acceleration - step, state.acceleration + step)
         accel = np.clip(accel, -lim.max_acceleration, lim.max_acceleration)

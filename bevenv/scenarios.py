@@ -14,6 +14,7 @@ from typing import Any
 import gymnasium as gym
 import highway_env  # noqa: F401  (registers highway-env's ids)
 from gymnasium.envs.registration import load_env_creator
+from highway_env.envs.merge_env import MergeEnv
 
 from .gt_map import CrossingSite
 
@@ -35,6 +36,26 @@ class Scenario:
         return load_env_creator(entry_point)
 
 
+MERGE_SPEED_LIMIT = 30.0  # m/s: merge-v0's ego starts at 30 m/s, its traffic at 29-31.5 m/s
+
+
+class MergeSimEnv(MergeEnv):
+    """highway-env's merge-v0 with its lanes limited to the 30 m/s it starts everyone at.
+
+    merge-v0 builds its lanes with ``StraightLane``'s default limit of 20 m/s, so an ego that
+    keeps the traffic's (and its own initial) speed overspeeds by 10 m/s from the first step,
+    and one that obeys the limit sheds 10 m/s among traffic at 30 m/s. highway-env's own newer
+    merge variant (``MergeGenericEnv``) gives its lanes 30 m/s; so does this one. highway-env's
+    IDM caps its desired speed at the lane's limit, so merge-v0's traffic also braked from its
+    29-31.5 m/s to 20 m/s within 3 s; with 30 m/s lanes it keeps the speeds it is given.
+    """
+
+    def _make_road(self) -> None:
+        super()._make_road()
+        for lane in self.road.network.lanes_list():
+            lane.speed_limit = MERGE_SPEED_LIMIT
+
+
 _ROUNDABOUT_ENTRIES = tuple(CrossingSite((f"{d}er", f"{d}es", 0), from_end=4.0) for d in "senw")
 _INTERSECTION_APPROACHES = tuple(CrossingSite((f"o{k}", f"ir{k}", 0), from_end=4.0) for k in range(4))
 
@@ -42,7 +63,7 @@ SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
         Scenario("Highway", "highway-v0", {"vehicles_count": 20, "duration": 40}),
-        Scenario("Merge", "merge-v0"),
+        Scenario("Merge", "bevenv.scenarios:MergeSimEnv"),  # merge-v0, lanes at 30 m/s
         Scenario("Roundabout", "roundabout-v0", {"duration": 20}, _ROUNDABOUT_ENTRIES),
         Scenario("Intersection", "intersection-v0", {"duration": 20}, _INTERSECTION_APPROACHES),
         # The one exception to DiscreteMetaAction: highway-env's racetrack only builds its

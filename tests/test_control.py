@@ -89,6 +89,33 @@ def test_tracker_stops_without_reversing():
     assert state.speed < 0.05
 
 
+def _standing_plan(x: float = 0.3) -> np.ndarray:
+    return np.stack([np.full(40, x), np.zeros(40), np.zeros(40), np.zeros(40)], -1)
+
+
+def test_tracker_comes_to_a_standstill():
+    """Below 0.2 m/s with a standing plan it brakes at 1 m/s^2, ramped at the jerk limit
+    (0.2 m/s^2 a step): 0.2 -> 0.18 -> 0.14 -> 0.08 -> 0 m/s (the last step brakes -v / dt)."""
+    tracker = LQRTracker(L)
+    state, speeds = BicycleState(0.0, 0.0, 0.0, 0.2), []
+    for _ in range(6):
+        accel, steer = tracker.control(state, _standing_plan())
+        state = bicycle_step(state, accel, steer, L)
+        speeds.append(state.speed)
+    assert speeds == pytest.approx([0.18, 0.14, 0.08, 0.0, 0.0, 0.0], abs=1e-12)
+    # From 6 m/s the LQR law alone left 0.05 m/s after 4 s (above nuPlan's 0.005 m/s "stopped"
+    # for TTC); now the ego stands still by then, within the jerk limit on the way.
+    state, accels, speeds = BicycleState(0.0, 0.0, 0.0, 6.0), [0.0], []
+    for _ in range(40):
+        accel, steer = tracker.control(state, _standing_plan(10.0))
+        state = bicycle_step(state, accel, steer, L)
+        accels.append(accel)
+        speeds.append(state.speed)
+    assert abs(state.speed) < 1e-12
+    stop = int(np.argmax(np.abs(speeds) < 1e-12))  # the step that reaches standstill
+    assert np.abs(np.diff(accels[: stop + 1])).max() <= ControlLimits().max_jerk * 0.1 + 1e-9
+
+
 def test_trajectory_frames_round_trip_and_checks():
     rng = np.random.default_rng(0)
     traj = np.c_[rng.normal(size=(40, 2)) * 5, rng.uniform(-3, 3, 40), rng.uniform(0, 20, 40)]

@@ -42,8 +42,10 @@ def _episode_digest(scenario: str, seed: int, steps: int, reset_options=None, **
 
 
 # Digests of 40 steps of episode seed 3 written by the code before work zones existed
-# (commit b07474d, /tmp/wt12_digest.py), with highway-env 1.10's traffic.
-BEFORE_WORK_ZONES = {"Highway": "8d61526898960fde", "Merge": "048375f57aea6cf1", "Exit": "0878177add0f4361",
+# (commit b07474d, /tmp/wt12_digest.py), with highway-env 1.10's traffic. Merge's is of its
+# 30 m/s lanes (issue 15; merge-v0's 20 m/s gave 048375f57aea6cf1): highway-env's IDM caps
+# its desired speed at the lane's limit, so the traffic no longer brakes from 30 to 20 m/s.
+BEFORE_WORK_ZONES = {"Highway": "8d61526898960fde", "Merge": "78d97d134e904653", "Exit": "0878177add0f4361",
                      "Town": "3151312074dcb3c5"}
 
 
