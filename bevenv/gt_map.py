@@ -16,6 +16,7 @@ geometrically, keeping the most visible line type.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -32,6 +33,7 @@ _LINE_PRIORITY = {LineType.CONTINUOUS_LINE: 3, LineType.CONTINUOUS: 2, LineType.
 DUPLICATE_TOLERANCE = 0.3  # m: lines closer than this are the same line
 _CHUNK = 32  # points per culling chunk
 SIMPLIFY_TOLERANCE = 0.02  # m: stored polylines deviate at most this from the sampled ones
+JUNCTION_RESOLUTION = 0.5  # m: cells of the junction raster (RoadGeometry.in_junction)
 
 
 @dataclass(frozen=True)
@@ -185,6 +187,34 @@ class RoadGeometry:
         to_src = np.array([[scale, 0.0, start[0]], [0.0, scale, start[1]]])
         return cv2.warpAffine(self._drivable, to_src, (shape[1], shape[0]),
                               flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0)
+
+    def in_junction(self, xy: np.ndarray) -> np.ndarray:
+        """Whether world points (..., 2) lie on the surfaces of lanes of two or more roads:
+        where roads cross or merge (the closed-loop metrics' junction test, on a raster of
+        JUNCTION_RESOLUTION). Consecutive lanes only touch at their joint: a joint is none."""
+        raster, junction = self._junctions
+        return raster.lookup(junction, np.asarray(xy, np.float64)).astype(bool)
+
+    @cached_property
+    def _junctions(self) -> tuple[_Raster, np.ndarray]:
+        """The cells covered by lanes of two or more roads, built on first use (only route
+        planners ask): each road's lanes filled into their own box, the boxes summed."""
+        sides = np.concatenate([side for lane in self.lanes for side in lane.sides])
+        raster = _Raster(sides.min(0) - 1.0, sides.max(0) + 1.0, JUNCTION_RESOLUTION)
+        count = np.zeros(raster.shape, np.uint8)
+        by_road: dict[tuple[str, str], list[LaneSample]] = {}
+        for lane in self.lanes:
+            by_road.setdefault(lane.key[:2], []).append(lane)
+        for lanes in by_road.values():
+            polygons = [raster.fixed_point(p) for p in _lane_polygons(lanes, inset=raster.resolution / 2)]
+            corner = np.min([p.min(0) for p in polygons], axis=0) >> 2  # shift 2: fixed point
+            far = np.max([p.max(0) for p in polygons], axis=0) >> 2
+            road = np.zeros((far[1] - corner[1] + 2, far[0] - corner[0] + 2), np.uint8)
+            for polygon in polygons:  # one call per polygon, as _fill
+                cv2.fillPoly(road, [polygon - (corner << 2)], 1, cv2.LINE_8, shift=2)
+            count[corner[1]:corner[1] + road.shape[0], corner[0]:corner[0] + road.shape[1]] += road
+        # Opened by one cell: where consecutive lanes meet, rounding can fill a cell line twice.
+        return raster, cv2.morphologyEx((count >= 2).astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
 
     def elements_world(self) -> list[tuple[MapClass, np.ndarray]]:
         """Every map element as (class, world polyline); crossings last, closed."""

@@ -70,3 +70,22 @@ def test_intersection_draws_no_line_twice():
                 d = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
                 assert (d.min(axis=1) > 0.3).mean() > 0.9, (i, j)
     env.close()
+
+
+def test_a_junction_is_where_lanes_of_two_roads_overlap():
+    """Road a-b-e runs along y = 0 (two lanes, joint at x = 100), road c-d crosses it at
+    x = 50; lanes are 4 m wide. Only the square where the two roads overlap is a junction:
+    not the joint of consecutive lanes, not two lanes of one road side by side."""
+    from highway_env.road.lane import StraightLane
+    from highway_env.road.road import RoadNetwork
+
+    net = RoadNetwork()
+    for y in (0.0, 4.0):
+        net.add_lane("a", "b", StraightLane([0.0, y], [100.0, y]))
+        net.add_lane("b", "e", StraightLane([100.0, y], [200.0, y]))
+    net.add_lane("c", "d", StraightLane([50.0, -50.0], [50.0, 50.0]))
+    geometry = RoadGeometry.from_network(net)
+    points = np.array([[50.0, 0.0], [51.5, 1.5], [50.0, 5.0], [20.0, 0.0], [20.0, 2.0], [100.0, 0.0], [50.0, 30.0],
+                       [50.0, 6.5]])
+    assert geometry.in_junction(points).tolist() == [True, True, True, False, False, False, False, False]
+    assert geometry.in_junction(points.reshape(2, 4, 2)).shape == (2, 4)

@@ -20,7 +20,8 @@ import numpy as np
 
 from ...planner import Planner, register_planner
 from ...types import Forecast
-from .trajectory import IDMParams, constant_velocity_futures, idm_trajectory, route_path, speed_limit, with_standing
+from .trajectory import (JUNCTION_HORIZON_STEPS, IDMParams, constant_velocity_futures, idm_trajectory, route_path,
+                         speed_limit, with_standing)
 
 
 @register_planner("reference")
@@ -34,7 +35,8 @@ class ReferencePlanner(Planner):
 
     def act(self, observation: dict, forecast: Forecast | None) -> np.ndarray:
         """The ego-frame IDM trajectory (40 rows of x, y, heading, speed); ``forecast`` is unused."""
-        futures = with_standing(constant_velocity_futures(observation), observation["route"].get("closures"))
+        futures = with_standing(constant_velocity_futures(observation, JUNCTION_HORIZON_STEPS),
+                                observation["route"].get("closures"))
         return idm_trajectory(observation, route_path(observation), futures, speed_limit(observation), self.params)
 
 

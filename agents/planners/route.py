@@ -13,7 +13,10 @@ sampled once per episode, so a step costs a few projections and array cuts.
 
 ``obs["route"]`` layout: ``paths`` (3, P, 2) float32 for [the lane LANE_LEFT goes to, the
 current lane, the lane LANE_RIGHT goes to]; ``valid`` (3,) bool; ``speed_limit`` (m/s of the
-current lane, NaN when unknown); ``spacing`` and ``back`` (m); ``closures`` (M, 4) float32:
+current lane, NaN when unknown); ``speed_limits`` (P,) float32: the limit at each point of the
+current lane's path (of the lane it lies on); ``junction`` (P,) bool: the current lane's points that lie in a
+junction (on lanes of two or more roads, :meth:`RoadGeometry.in_junction`); ``spacing`` and
+``back`` (m); ``closures`` (M, 4) float32:
 the work zones' closure blocks within 250 m (x, y, length, width; none without zones).
 """
 
@@ -94,23 +97,28 @@ class RouteProvider:
         to_ego = frames.world_to_ego_matrix(np.asarray(ego.position, np.float64), float(ego.heading))
         paths = np.zeros((3, self.points, 2), np.float32)
         valid = np.zeros(3, bool)
+        junction = np.zeros(self.points, bool)
+        limits = np.full(self.points, np.nan, np.float32)
         for i, k in enumerate(keys):
             if k is None or k not in self._lanes:
                 continue
-            world = self._path(network, k, route, np.asarray(ego.position, np.float64))
+            world, lane_limits = self._path(network, k, route, np.asarray(ego.position, np.float64))
             if world is not None:
                 paths[i] = frames.apply(to_ego, world)
                 valid[i] = True
-        limit = getattr(network.get_lane(key), "speed_limit", None)
-        return {"paths": paths, "valid": valid, "speed_limit": float(limit) if limit is not None else float("nan"),
-                "spacing": self.spacing, "back": self.back, "closures": _closures(sim.road, to_ego)}
+                if i == 1:
+                    junction, limits = base.geometry.in_junction(world), lane_limits
+        return {"paths": paths, "valid": valid, "speed_limit": _speed_limit(network.get_lane(key)), "speed_limits": limits,
+                "junction": junction, "spacing": self.spacing, "back": self.back, "closures": _closures(sim.road, to_ego)}
 
     # ------------------------------------------------------------------ one lane
-    def _path(self, network, key, route, position) -> np.ndarray | None:
+    def _path(self, network, key, route, position) -> tuple[np.ndarray | None, np.ndarray]:
+        """(points, P) world points along the lane and its route successors, and (P,) the
+        speed limit of the lane each point lies on (a bridge: the lane it leads to)."""
         lane = network.get_lane(key)
         s0 = float(lane.local_coordinates(position)[0])
         need = self.back + self.spacing * (self.points - 1)
-        pieces, start = [], s0 - self.back
+        pieces, limits, start = [], [], s0 - self.back
         length_so_far = 0.0
         for _ in range(MAX_SEGMENTS):
             center, arc = self._lanes[key]
@@ -125,8 +133,10 @@ class RouteProvider:
                 part = part[1:]
             elif pieces and len(part) and np.linalg.norm(part[0] - pieces[-1][-1]) > BRIDGE_GAP_M:
                 pieces.append(self._bridge(pieces[-1][-1], part[0]))
+                limits.append(_speed_limit(network.get_lane(key)))
             if len(part):
                 pieces.append(part)
+                limits.append(_speed_limit(network.get_lane(key)))
                 length_so_far = float(_arc(np.vstack(pieces))[-1])
             if length_so_far >= need:
                 break
@@ -135,13 +145,15 @@ class RouteProvider:
                 break
             key, start = nxt, 0.0
         pts = np.vstack(pieces) if pieces else np.zeros((0, 2))
+        none = (None, np.full(self.points, np.nan, np.float32))
         if len(pts) < 2:
-            return None
+            return none
+        point_limits = np.concatenate([np.full(len(p), v) for p, v in zip(pieces, limits)])
         arc = _arc(pts)
         keep = np.r_[True, np.diff(arc) > 1e-6]
-        pts, arc = pts[keep], arc[keep]
+        pts, arc, point_limits = pts[keep], arc[keep], point_limits[keep]
         if len(pts) < 2:
-            return None
+            return none
         s = np.arange(self.points) * self.spacing
         out = np.stack([np.interp(s, arc, pts[:, 0]), np.interp(s, arc, pts[:, 1])], -1)
         beyond = s > arc[-1]
@@ -149,7 +161,8 @@ class RouteProvider:
             direction = pts[-1] - pts[-2]
             direction /= max(np.linalg.norm(direction), 1e-9)
             out[beyond] = pts[-1] + (s[beyond] - arc[-1])[:, None] * direction
-        return out
+        # Each point takes the limit of the sampled point at or before it (its lane).
+        return out, point_limits[np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(arc) - 1)].astype(np.float32)
 
     def _bridge(self, end: np.ndarray, start: np.ndarray) -> np.ndarray:
         """Points from a lane's end to the next lane's start where the network leaves a gap
@@ -204,6 +217,11 @@ class RouteProvider:
         return nkey if nkey in self._lanes else None
 
 
+def _speed_limit(lane) -> float:
+    limit = getattr(lane, "speed_limit", None)
+    return float(limit) if limit is not None else float("nan")
+
+
 def route_observation(env, provider: RouteProvider | None = None) -> dict:
     """``obs["route"]`` for the env's current state (a fresh provider unless one is given)."""
     return (provider or RouteProvider())(env)
@@ -215,4 +233,5 @@ def straight_route(lane_width: float = 4.0, points: int = ROUTE_POINTS, spacing:
     y = np.arange(points) * spacing - back
     paths = np.stack([np.stack([np.full(points, x), y], -1) for x in (-lane_width, 0.0, lane_width)]).astype(np.float32)
     return {"paths": paths, "valid": np.array([True, True, True]), "speed_limit": float("nan"),
+            "speed_limits": np.full(points, np.nan, np.float32), "junction": np.zeros(points, bool),
             "spacing": spacing, "back": back}

@@ -28,6 +28,9 @@ from scipy.spatial import cKDTree
 from ...control import MIN_TRAJECTORY_STEPS, TRAJECTORY_DT
 
 HORIZON_STEPS = MIN_TRAJECTORY_STEPS  # 4 s at 10 Hz
+JUNCTION_HORIZON_STEPS = 100  # 10 s: who arrives while the ego crosses a junction from standstill
+WAITING_SPEED = 1.0  # m/s: a plan this slow inside a junction waits there
+EXCESS_TIME_S = 1.0  # s: the time constant with which IDM sheds speed above its desired speed
 DEFAULT_SPEED_LIMIT = 20.0  # m/s where the route has none
 LANE_HALF_WIDTH = 2.0  # m: highway-env's lanes are 4 m wide
 
@@ -43,7 +46,7 @@ class IDMParams:
     exponent: float = 4.0
     corridor_margin_m: float = 0.3  # beyond the two half widths, for a vehicle to block the path
     max_lateral_accel: float = 2.0  # m/s^2 through curves (bevenv.town's comfortable curve speed)
-    curve_decel: float = 1.5  # m/s^2: how early the ego slows for a curve ahead
+    curve_decel: float = 1.5  # m/s^2: how early the ego slows for a curve or a lower speed limit ahead
     yield_margin_s: float = 1.0  # an agent entering the path this much after the ego arrives still blocks it
 
 
@@ -92,11 +95,7 @@ class Path:
         kappa = np.r_[0.0, np.diff(heading) / np.maximum((ds[1:] + ds[:-1]) / 2, 1e-6), 0.0]
         width = max(int(round(window_m / max(float(np.median(ds)), 1e-3))), 1)
         kappa = np.convolve(np.abs(kappa), np.ones(width) / width, mode="same")
-        cap = np.sqrt(max_lateral_accel / np.maximum(kappa, 1e-6))
-        # Reachable by braking: cap(s) <= sqrt(cap(s')^2 + 2 decel (s' - s)) for every s' >= s.
-        ahead = np.sqrt(cap[None, :] ** 2 + 2 * decel * np.maximum(self.arc[None, :] - self.arc[:, None], 0.0))
-        ahead = np.where(self.arc[None, :] >= self.arc[:, None], ahead, np.inf)
-        return ahead.min(axis=1)
+        return reachable_by_braking(self.arc, np.sqrt(max_lateral_accel / np.maximum(kappa, 1e-6)), decel)
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(arc length, unsigned distance) of each point's foot on the path: on one of the two
@@ -116,6 +115,28 @@ class Path:
             best_d = np.where(better, d, best_d)
             best_s = np.where(better, self.arc[j] + t * np.sqrt(length2), best_s)
         return best_s.reshape(p.shape[:-1]), best_d.reshape(p.shape[:-1])
+
+
+def reachable_by_braking(arc: np.ndarray, cap: np.ndarray, decel: float) -> np.ndarray:
+    """(P,) the highest speed at each point from which braking at ``decel`` keeps every cap
+    ahead: min over s' >= s of sqrt(cap(s')^2 + 2 decel (s' - s)). NaN caps are none."""
+    cap = np.where(np.isfinite(cap), cap, np.inf)
+    ahead = np.sqrt(cap[None, :] ** 2 + 2 * decel * np.maximum(arc[None, :] - arc[:, None], 0.0))
+    return np.where(arc[None, :] >= arc[:, None], ahead, np.inf).min(axis=1)
+
+
+def speed_caps(observation: dict, path: Path, params: IDMParams) -> tuple[np.ndarray, np.ndarray]:
+    """(arc lengths, speed caps) along ``path``: its curves (:meth:`Path.curve_speed_cap`) and
+    the speed limits of the lanes the route's current lane leads into (``obs["route"]
+    ["speed_limits"]``), each reached by braking at ``params.curve_decel``, so the ego enters
+    a slower lane at its limit instead of shedding the excess once on it."""
+    cap = path.curve_speed_cap(params.max_lateral_accel, params.curve_decel)
+    route = observation.get("route") or {}
+    limits = np.asarray(route.get("speed_limits", ()), np.float64)
+    if np.isfinite(limits).any():
+        arc = np.arange(len(limits)) * float(route["spacing"])
+        cap = np.minimum(cap, np.interp(path.arc, arc, reachable_by_braking(arc, limits, params.curve_decel)))
+    return path.arc, cap
 
 
 def route_path(observation: dict, lane: int = 1) -> Path | None:
@@ -155,6 +176,10 @@ class AgentFutures:
         d = np.linalg.norm(np.diff(self.xy, axis=1), axis=-1) / TRAJECTORY_DT
         return np.concatenate([d[:, :1], d], axis=1)
 
+    def first(self, steps: int) -> "AgentFutures":
+        """The same agents over at most ``steps`` steps."""
+        return AgentFutures(self.xy[:, : steps + 1], self.size, self.track_ids)
+
 
 def current_agents(observation: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(track ids, xy, velocity, heading, size) of the valid non-ego agents now, ego frame."""
@@ -185,14 +210,19 @@ def with_standing(futures: AgentFutures, obstacles: np.ndarray | None) -> AgentF
 
 
 # ---------------------------------------------------------------------- IDM
+def on_path(path: Path, futures: AgentFutures, ego_width: float, params: IDMParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(arc position, whether in the ego's corridor, extent along the path), each (N, T + 1)."""
+    s, dist = path.project(futures.xy)
+    across, along = extents_on_path(path, futures, s)
+    return s, dist < ego_width / 2 + across + params.corridor_margin_m, along
+
+
 def blocking_leaders(path: Path, futures: AgentFutures, ego_s: float, ego_speed: float, ego_width: float,
                      params: IDMParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(arc position, along-path speed, length) of each agent that blocks the path ahead."""
     if len(futures.xy) == 0:
         return np.zeros(0), np.zeros(0), np.zeros(0)
-    s, dist = path.project(futures.xy)  # (N, T + 1)
-    across, along = extents_on_path(path, futures, s)
-    on = dist < ego_width / 2 + across + params.corridor_margin_m
+    s, on, along = on_path(path, futures, ego_width, params)  # (N, T + 1)
     ahead = s > ego_s
     entering = on & ahead
     first = np.argmax(entering, axis=1)
@@ -236,10 +266,13 @@ def idm_profile(speed: float, ego_s: float, ego_length: float, target_speed: flo
     half = (np.asarray(leader_length, np.float64) + ego_length) / 2
     positions, speeds = np.zeros(steps), np.zeros(steps)
     for k in range(steps):
-        target = max(min(target_speed, float(np.interp(s, *cap))) if cap is not None else target_speed, 0.1)
+        # The cap is read where the ego will be one EXCESS_TIME_S on: the excess over it is
+        # closed at that time constant, so the ego reaches a cap's speed where it begins.
+        ahead = s + v * EXCESS_TIME_S
+        target = max(min(target_speed, float(np.interp(ahead, *cap))) if cap is not None else target_speed, 0.1)
         # Above the desired speed (a lower limit ahead, a start above it) IDM's free-road term
         # would only creep down to it; close the excess with a 1 s time constant instead.
-        accel = params.max_accel * (1.0 - (v / target) ** params.exponent) if v <= target else -(v - target) / 1.0
+        accel = params.max_accel * (1.0 - (v / target) ** params.exponent) if v <= target else -(v - target) / EXCESS_TIME_S
         gaps = lead_s - half - s
         ahead = gaps > -half  # a leader still in front of the ego's centre
         if ahead.any():
@@ -257,6 +290,66 @@ def idm_profile(speed: float, ego_s: float, ego_length: float, target_speed: flo
     return positions, speeds
 
 
+def junction_ahead(observation: dict, ego_s: float) -> tuple[float, float] | None:
+    """(entry, exit) arc lengths along the route's current lane of the next junction
+    (``obs["route"]["junction"]``), while the ego's centre is still before it; else None."""
+    route = observation.get("route") or {}
+    flags = np.asarray(route.get("junction", ()), bool)
+    if not flags.any():
+        return None
+    arc = np.arange(len(flags)) * float(route["spacing"])
+    if flags[min(int(round(ego_s / float(route["spacing"]))), len(flags) - 1)]:
+        return None  # inside one already
+    ahead = np.flatnonzero(flags & (arc > ego_s))
+    if len(ahead) == 0:
+        return None
+    start = int(ahead[0])
+    run = int(np.argmin(flags[start:])) if not flags[start:].all() else len(flags) - start
+    return float(arc[start]), float(arc[start + run - 1])
+
+
+def waits_in_junction(positions: np.ndarray, speeds: np.ndarray, junction: tuple[float, float]) -> bool:
+    """Whether a plan (arc lengths and speeds at 0.1 s steps) slows below WAITING_SPEED with
+    the ego's centre inside the junction: it would wait there, in the way of the other lanes."""
+    inside = (positions >= junction[0]) & (positions <= junction[1])
+    return bool(np.any(inside & (speeds < WAITING_SPEED)))
+
+
+def meets_in_junction(path: Path, futures: AgentFutures, junction: tuple[float, float], ego_positions: np.ndarray,
+                      ego_s: float, ego_length: float, ego_width: float, params: IDMParams) -> bool:
+    """Whether an agent that crosses or merges into the path inside the junction would be
+    there while the ego is, the ego driving ``ego_positions`` (arc lengths at 0.1 s steps).
+
+    The ego occupies an agent's entry point from when its front reaches the agent's box to
+    when its rear has passed it; the agent from when it enters the ego's corridor until it
+    leaves it (never, within the horizon, for one that merges and drives on along the path).
+    They meet when the two spans come within ``yield_margin_s`` of each other. Agents on the
+    path now (leaders, followers) are car following, not a conflict.
+    """
+    if len(futures.xy) == 0:
+        return False
+    s, on, along = on_path(path, futures, ego_width, params)
+    entry, exit_ = junction
+    inside = on & (s >= entry - along / 2) & (s <= exit_ + along / 2)
+    times = np.arange(1, len(ego_positions) + 1) * TRAJECTORY_DT
+
+    def reaches(arc: float) -> float:  # when the ego's centre gets to ``arc`` (inf: not within the horizon)
+        if ego_s >= arc:
+            return 0.0
+        later = np.flatnonzero(ego_positions >= arc)
+        return float(times[later[0]]) if len(later) else np.inf
+
+    for n in np.flatnonzero(inside.any(axis=1) & ~on[:, 0]):
+        k_in = int(np.argmax(inside[n]))
+        stays = inside[n, k_in:]
+        agent_out = np.inf if stays.all() else (k_in + int(np.argmin(stays))) * TRAJECTORY_DT
+        reach = (ego_length + along[n, k_in]) / 2
+        ego_in, ego_out = reaches(s[n, k_in] - reach), reaches(s[n, k_in] + reach)
+        if k_in * TRAJECTORY_DT < ego_out + params.yield_margin_s and ego_in < agent_out + params.yield_margin_s:
+            return True
+    return False
+
+
 def path_trajectory(path: Path, positions: np.ndarray, speeds: np.ndarray) -> np.ndarray:
     """(steps, 4) ego-frame rows (x, y, heading, speed) along ``path`` at the arc positions."""
     xy, heading = path.sample(positions)
@@ -268,15 +361,35 @@ def idm_trajectories(observation: dict, path: Path, futures: AgentFutures, targe
     """IDM trajectories along ``path`` behind the agents that block it, one per desired
     speed (ego-frame rows); the path's leaders and curve caps are found once for all.
     ``phantom`` = (distance ahead, speed) adds a leader the ego cannot see past (the edge of
-    what its forecasts cover)."""
+    what its forecasts cover). Leaders are read from the first HORIZON_STEPS of ``futures``;
+    longer futures also serve the junction check.
+
+    **Junctions** (``obs["route"]["junction"]``): before entering one, the ego checks its
+    plan over the futures' whole horizon; where the plan would wait inside the junction
+    (yielding at a conflict point, :func:`waits_in_junction`), or an agent that crosses or
+    merges into the path inside it would be there while the ego is (:func:`meets_in_junction`),
+    it waits at the entry instead (a standing leader there), out of the other lanes. Only while it can still stop with its
+    centre before the entry (its front may stand a little way in)."""
     ego_len, ego_width = (float(v) for v in np.asarray(observation["agents"]["size"], np.float64)[0])
     speed = float(np.linalg.norm(np.asarray(observation["agents"]["velocity"], np.float64)[0, -1]))
     ego_s = float(path.project(np.zeros(2))[0])
-    lead = blocking_leaders(path, futures, ego_s, speed, ego_width, params)
+    lead = blocking_leaders(path, futures.first(HORIZON_STEPS), ego_s, speed, ego_width, params)
     if phantom is not None:
         lead = tuple(np.r_[a, b] for a, b in zip(lead, (ego_s + phantom[0], phantom[1], 0.0)))
-    cap = (path.arc, path.curve_speed_cap(params.max_lateral_accel, params.curve_decel))
-    return [path_trajectory(path, *idm_profile(speed, ego_s, ego_len, target, *lead, params, cap)) for target in target_speeds]
+    cap = speed_caps(observation, path, params)
+    junction = junction_ahead(observation, ego_s)
+    if junction is not None and speed**2 > 2 * params.max_decel * max(junction[0] - ego_s, 0.0):
+        junction = None  # too late to stop with the centre before it
+    out = []
+    for target in target_speeds:
+        leaders = lead
+        if junction is not None:
+            planned, planned_v = idm_profile(speed, ego_s, ego_len, target, *lead, params, cap, steps=futures.xy.shape[1] - 1)
+            if (waits_in_junction(planned, planned_v, junction)
+                    or meets_in_junction(path, futures, junction, planned, ego_s, ego_len, ego_width, params)):
+                leaders = tuple(np.r_[a, b] for a, b in zip(lead, (junction[0], 0.0, 0.0)))
+        out.append(path_trajectory(path, *idm_profile(speed, ego_s, ego_len, target, *leaders, params, cap)))
+    return out
 
 
 def idm_trajectory(observation: dict, path: Path, futures: AgentFutures, target_speed: float,
