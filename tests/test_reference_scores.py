@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
-from bevenv.agents.planners import ReferencePlanner, straight_route
+from bevenv.agents.planners import ReferencePlanner, RouteProvider, straight_route
 from bevenv.agents.planners.route import ROUTE_BACK, ROUTE_POINTS, ROUTE_SPACING
 from bevenv.env import BevEnv
 from bevenv.eval.closed_loop import ClosedLoopTask, run_closed_loop_episode
@@ -93,3 +93,26 @@ def test_intersection_seed_that_collided_now_waits_at_the_entry():
     fault). It now waits before the junction until it can cross without stopping in it."""
     metrics = reference_episode("Intersection", 2000007, 80)["metrics"]
     assert metrics["at_fault_collision"] == 0.0 and metrics["ttc_within_bound"] == 1.0
+
+
+def test_the_route_carries_junctions_and_speed_limits_ahead():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = BevEnv("Intersection", action="trajectory", **SMALL)
+        env.reset(seed=2000000)
+        route = RouteProvider()(env)
+    ego = env.simulator.vehicle
+    to_end = ego.lane.length - float(ego.lane.local_coordinates(ego.position)[0])  # to the approach's end
+    first = int(np.argmax(route["junction"])) * ROUTE_SPACING - ROUTE_BACK
+    assert route["junction"].any() and first == pytest.approx(to_end, abs=1.0)
+    env.close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = BevEnv("TownTest", action="trajectory", **SMALL)
+        env.reset(seed=2000000)  # a 15 m/s road into an 8.3 m/s junction lane, 50 m on
+        route = RouteProvider()(env)
+    limits = route["speed_limits"]
+    assert limits[int(ROUTE_BACK / ROUTE_SPACING)] == pytest.approx(route["speed_limit"])
+    lane_limits = {np.float32(lane.speed_limit) for lane in env.simulator.road.network.lanes_list()}
+    assert set(limits.tolist()) <= lane_limits and limits.min() < limits[int(ROUTE_BACK / ROUTE_SPACING)]
+    env.close()
