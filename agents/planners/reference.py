@@ -2,9 +2,10 @@
 
 :class:`ReferencePlanner` (``"reference"``) is a trajectory planner: every step it follows
 the centerline of the ego's lane on its navigation route (``obs["route"]``) with an IDM
-speed profile up to the lane's speed limit, behind the vehicles that block the lane now or
-will enter it before the ego passes, read from the true current state of every observed
-vehicle continued at constant velocity (privileged: no perception, no forecaster), and
+speed profile up to the lane's speed limit (and the lower limits of the lanes ahead), behind
+the vehicles that block the lane now or will enter it before the ego passes (waiting before a
+junction rather than inside it), read from the true current state of every observed
+vehicle continued at constant velocity for 10 s (privileged: no perception, no forecaster), and
 behind work-zone closures on the lane (``obs["route"]["closures"]``). It
 keeps its lane, as nuPlan's IDM planner does. Its rollout of each scenario and seed gives
 the progress that the closed-loop ``progress`` metric is normalised by (nuPlan normalises

@@ -15,7 +15,12 @@ width plus half its own width plus a margin of the path. If it is on the path no
 leader at its arc position, moving at its speed along the path. If it only enters later
 (crossing or merging traffic), it is a leader at the arc position where it enters, moving
 at its along-path speed there, when it gets there before the ego could pass: the IDM then
-waits at the conflict point rather than racing the other vehicle through it.
+waits at the conflict point rather than racing the other vehicle through it. Before a
+junction (``obs["route"]["junction"]``) it waits at the entry instead, where the plan would
+wait inside or meet crossing traffic there (:func:`idm_trajectories`).
+
+**Speed caps.** The desired speed is capped by the curves ahead and by the speed limits of
+the lanes the route leads into (``obs["route"]["speed_limits"]``), each reached by braking.
 """
 
 from __future__ import annotations
@@ -268,8 +273,8 @@ def idm_profile(speed: float, ego_s: float, ego_length: float, target_speed: flo
     for k in range(steps):
         # The cap is read where the ego will be one EXCESS_TIME_S on: the excess over it is
         # closed at that time constant, so the ego reaches a cap's speed where it begins.
-        ahead = s + v * EXCESS_TIME_S
-        target = max(min(target_speed, float(np.interp(ahead, *cap))) if cap is not None else target_speed, 0.1)
+        read_at = s + v * EXCESS_TIME_S
+        target = max(min(target_speed, float(np.interp(read_at, *cap))) if cap is not None else target_speed, 0.1)
         # Above the desired speed (a lower limit ahead, a start above it) IDM's free-road term
         # would only creep down to it; close the excess with a 1 s time constant instead.
         accel = params.max_accel * (1.0 - (v / target) ** params.exponent) if v <= target else -(v - target) / EXCESS_TIME_S
@@ -368,8 +373,8 @@ def idm_trajectories(observation: dict, path: Path, futures: AgentFutures, targe
     plan over the futures' whole horizon; where the plan would wait inside the junction
     (yielding at a conflict point, :func:`waits_in_junction`), or an agent that crosses or
     merges into the path inside it would be there while the ego is (:func:`meets_in_junction`),
-    it waits at the entry instead (a standing leader there), out of the other lanes. Only while it can still stop with its
-    centre before the entry (its front may stand a little way in)."""
+    it waits at the entry instead (a standing leader there), out of the other lanes; only while
+    it can still stop with its centre before the entry (its front may stand a little way in)."""
     ego_len, ego_width = (float(v) for v in np.asarray(observation["agents"]["size"], np.float64)[0])
     speed = float(np.linalg.norm(np.asarray(observation["agents"]["velocity"], np.float64)[0, -1]))
     ego_s = float(path.project(np.zeros(2))[0])
