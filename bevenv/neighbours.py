@@ -16,14 +16,14 @@ float rounding):
   ``-VEHICLE_LENGTH <= longitudinal < length + VEHICLE_LENGTH``. For straight lanes that is
   a rectangle; a sine lane adds its amplitude to the lateral bound; a circular lane needs
   the distance from its centre within ``radius -+ (width / 2 + 1)``. Other lane types are
-  never rejected (their objects all go to the exact test). A query on one straight lane
-  (the common case) keeps only the objects that can be, or tie with, the nearest one
-  ahead and behind (:func:`straight_lane_candidates`).
+  never rejected (their objects all go to the exact test). The exact test runs once per
+  lane and road step (:meth:`IndexedRoad.on_lane_objects`): every vehicle that searches a
+  lane reuses its objects' coordinates, which are highway-env's own floats.
 - collisions: highway-env's own spherical pre-check,
   ``|p_j - p_i| > (diag_i + diag_j) / 2 + speed_i dt``, on every pair at once.
 
-Object positions are read once per road step and again whenever the road's object lists
-change. Roads with fewer than ``INDEX_FROM`` objects run highway-env's loops unchanged.
+Object positions (and the per-lane results) are read once per road step and again whenever
+the road's object lists change. Roads with fewer than ``INDEX_FROM`` objects run highway-env's loops unchanged.
 """
 
 from __future__ import annotations
@@ -55,29 +55,6 @@ def could_be_on_lane(lane, positions: np.ndarray, margin: float = NEIGHBOUR_MARG
         r = np.linalg.norm(positions - lane.center, axis=1)
         return np.abs(lane.radius - r) <= lane.width / 2 + margin + SLACK
     return np.ones(len(positions), bool)
-
-
-def straight_lane_candidates(lane, positions: np.ndarray, searchable: np.ndarray, s: float) -> np.ndarray:
-    """Indices of the objects among which highway-env's loop finds the same front and rear
-    neighbour on one straight lane as among all of them.
-
-    With the lane coordinates computed in numpy (``SLACK`` above their rounding error), an
-    object *surely* on the lane and surely ahead bounds the front neighbour's coordinate:
-    only objects that may be on the lane with a coordinate between ``s`` and that bound can
-    be it, or tie with it. Likewise behind. Every object that can matter (ties included) is
-    kept, so the exact loop over these, in road order, returns what it returns over all.
-    """
-    delta = positions - lane.start
-    lon = delta @ lane.direction
-    lat = np.abs(delta @ lane.direction_lateral)
-    half, reach = lane.width / 2 + NEIGHBOUR_MARGIN, lane.VEHICLE_LENGTH
-    maybe = searchable & (lat <= half + SLACK) & (lon >= -reach - SLACK) & (lon < lane.length + reach + SLACK)
-    surely = maybe & (lat <= half - SLACK) & (lon >= -reach + SLACK) & (lon < lane.length + reach - SLACK)
-    ahead, behind = surely & (lon >= s + SLACK), surely & (lon < s - SLACK)
-    front_bound = lon[ahead].min() + 2 * SLACK if ahead.any() else np.inf
-    rear_bound = lon[behind].max() - 2 * SLACK if behind.any() else -np.inf
-    keep = maybe & (((lon >= s - SLACK) & (lon <= front_bound)) | ((lon <= s + SLACK) & (lon >= rear_bound)))
-    return np.flatnonzero(keep)
 
 
 def search_lanes(road: Road, lane_index) -> list[tuple[object, float]]:
@@ -116,7 +93,26 @@ class IndexedRoad(Road):
             self._index_objects = self.vehicles + self.objects
             self._index_positions = np.array([o.position for o in self._index_objects], float).reshape(-1, 2)
             self._index_searchable = np.array([not isinstance(o, Landmark) for o in self._index_objects], bool)
+            self._index_lanes = {}
         return self._index_objects, self._index_positions, self._index_searchable
+
+    def on_lane_objects(self, lane) -> tuple[list[int], list[float]]:
+        """The searched objects (not landmarks) on ``lane`` by highway-env's ``on_lane``
+        (margin NEIGHBOUR_MARGIN): their rows in the snapshot, in road order, and their
+        longitudinal coordinates on it. Once per lane and snapshot: positions do not change
+        between road steps, so every query of the step would compute the same floats."""
+        objects, positions, searchable = self._snapshot()
+        found = self._index_lanes.get(lane)
+        if found is None:
+            rows, coords = [], []
+            for i in np.flatnonzero(searchable & could_be_on_lane(lane, positions)).tolist():
+                position = objects[i].position
+                s_v, lat_v = lane.local_coordinates(position)
+                if lane.on_lane(position, s_v, lat_v, margin=NEIGHBOUR_MARGIN):
+                    rows.append(i)
+                    coords.append(s_v)
+            found = self._index_lanes[lane] = (rows, coords)
+        return found
 
     def neighbour_vehicles(self, vehicle, lane_index=None):
         """The preceding and following object on the lane, as ``Road.neighbour_vehicles``."""
@@ -127,31 +123,21 @@ class IndexedRoad(Road):
             return None, None
         lanes = search_lanes(self, lane_index)
         s = lanes[0][0].local_coordinates(vehicle.position)[0]
-        objects, positions, searchable = self._snapshot()
-        if len(lanes) == 1 and type(lanes[0][0]) is StraightLane:
-            searchable = searchable.copy()
-            searchable[[i for i, o in enumerate(objects) if o is vehicle]] = False
-            candidates = straight_lane_candidates(lanes[0][0], positions, searchable, s)
-        else:
-            maybe = np.zeros(len(objects), bool)
-            for lane, _ in lanes:
-                maybe |= could_be_on_lane(lane, positions)
-            candidates = np.flatnonzero(maybe)
+        objects = self._snapshot()[0]
+        # Each object counts on the first search lane it is on, as in highway-env's loop.
+        first: dict[int, float] = {}
+        for lane, offset in lanes:
+            for i, s_v in zip(*self.on_lane_objects(lane)):
+                first.setdefault(i, s_v + offset)
         s_front = s_rear = v_front = v_rear = None
-        for i in candidates:
+        for i, s_v in (sorted(first.items()) if len(lanes) > 1 else first.items()):  # road order
             v = objects[i]
-            if v is vehicle or isinstance(v, Landmark):
+            if v is vehicle:
                 continue
-            for lane, offset in lanes:
-                s_v, lat_v = lane.local_coordinates(v.position)
-                if not lane.on_lane(v.position, s_v, lat_v, margin=NEIGHBOUR_MARGIN):
-                    continue
-                s_v += offset
-                if s <= s_v and (s_front is None or s_v <= s_front):
-                    s_front, v_front = s_v, v
-                if s_v < s and (s_rear is None or s_v > s_rear):
-                    s_rear, v_rear = s_v, v
-                break  # the first lane it is on counts, as in highway-env
+            if s <= s_v and (s_front is None or s_v <= s_front):
+                s_front, v_front = s_v, v
+            if s_v < s and (s_rear is None or s_v > s_rear):
+                s_rear, v_rear = s_v, v
         return v_front, v_rear
 
     def step(self, dt: float) -> None:
@@ -188,5 +174,5 @@ def install(road: Road) -> bool:
     cls = INDEXED_CLASSES.get(type(road))
     if cls is not None:
         road.__class__ = cls
-        road._index_steps, road._index_key = 0, None
+        road._index_steps, road._index_key, road._index_lanes = 0, None, {}
     return isinstance(road, IndexedRoad)

@@ -7,10 +7,11 @@ import pytest
 from highway_env.road.lane import CircularLane, SineLane, StraightLane
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Landmark
 
 from bevenv import neighbours
 from bevenv.env import BevEnv, restore_vehicle_class_constants
-from bevenv.neighbours import IndexedRoad, could_be_on_lane, install, straight_lane_candidates
+from bevenv.neighbours import IndexedRoad, could_be_on_lane, install
 
 
 def _state(sim) -> list:
@@ -114,15 +115,27 @@ def test_lane_bound_never_rejects_a_point_on_the_lane(lane):
     assert not maybe.all()  # and the bound does reject
 
 
-def test_straight_lane_candidates_hand_worked():
-    lane = StraightLane([0, 0], [100, 0], width=4)
-    positions = np.array([[10, 0], [20, 0], [30, 0], [20, 1.0], [25, 9.0], [5, 0]], float)
-    searchable = np.ones(len(positions), bool)
-    # query at s = 15: the front neighbour is at 20 (two objects tie there), the rear at 10;
-    # 30 and 5 are beyond them, 25 is off the lane
-    np.testing.assert_array_equal(straight_lane_candidates(lane, positions, searchable, 15.0), [0, 1, 3])
-    searchable[0] = False  # not searched (the vehicle itself, or a landmark): the rear becomes 5
-    np.testing.assert_array_equal(straight_lane_candidates(lane, positions, searchable, 15.0), [1, 3, 5])
+def test_on_lane_objects_and_neighbours_hand_worked(monkeypatch):
+    """One straight 4 m lane: on it (|lateral| <= 2 + 1 m) the vehicles at x = 10, 20, 30,
+    (20, 1) and 5, not the one 9 m to the side nor the landmark. The front neighbour of the
+    vehicle at 10 is at 20, where two tie (highway-env's loop keeps the later one), its
+    rear neighbour the one at 5."""
+    monkeypatch.setattr(neighbours, "INDEX_FROM", 0)
+    net = RoadNetwork()
+    net.add_lane("a", "b", StraightLane([0, 0], [100, 0], width=4))
+    road = Road(network=net)
+    for xy in ([10, 0], [20, 0], [30, 0], [20, 1.0], [25, 9.0], [5, 0]):
+        road.vehicles.append(Vehicle(road, xy, speed=5.0))
+    road.objects.append(Landmark(road, [40, 0]))
+    expected = [Road.neighbour_vehicles(road, v, ("a", "b", 0)) for v in road.vehicles]
+    install(road)
+    rows, coords = road.on_lane_objects(net.get_lane(("a", "b", 0)))
+    assert rows == [0, 1, 2, 3, 5] and coords == [10.0, 20.0, 30.0, 20.0, 5.0]
+    assert road.neighbour_vehicles(road.vehicles[0], ("a", "b", 0)) == (road.vehicles[3], road.vehicles[5])
+    assert [road.neighbour_vehicles(v, ("a", "b", 0)) for v in road.vehicles] == expected
+    road.vehicles[1].position = np.array([50.0, 0.0])
+    road.step(0.0)  # a road step: read again
+    assert road.on_lane_objects(net.get_lane(("a", "b", 0)))[1] == [10.0, 50.0, 30.0, 20.0, 5.0]
 
 
 def test_bevenv_installs_the_index_on_highway_env_roads_only():
