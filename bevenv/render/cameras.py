@@ -15,6 +15,7 @@ is fixed), per-pixel plane depth for each box face.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -111,12 +112,15 @@ class _CameraModel:
         self.fog_rows = int(foggy[-1]) + 1 if len(foggy) else 0
         self.fog_weight = np.ascontiguousarray(weight[: self.fog_rows])
         self.haze = np.full((self.fog_rows, w, 3), palette.SKY_HORIZON, np.uint8)
+        # Ego-frame ground point (x, y, 1) -> image pixel from row0 (the same product, left to
+        # right, as it would be with the step's canvas_to_ego appended).
+        lift = np.array([[1.0, 0.0, -self.t[0]], [0.0, 1.0, -self.t[1]], [0.0, 0.0, -self.t[2]]])
+        shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, -self.row0], [0.0, 0.0, 1.0]])
+        self._ego_ground_to_image = shift @ self.K @ self.R.T @ lift
 
     def ground_homography(self, canvas_to_ego: np.ndarray) -> np.ndarray:
         """Canvas pixel -> image pixel (rows counted from row0) for points on the ground."""
-        lift = np.array([[1.0, 0.0, -self.t[0]], [0.0, 1.0, -self.t[1]], [0.0, 0.0, -self.t[2]]])
-        shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, -self.row0], [0.0, 0.0, 1.0]])
-        return shift @ self.K @ self.R.T @ lift @ canvas_to_ego
+        return self._ego_ground_to_image @ canvas_to_ego
 
 
 class CameraRenderer:
@@ -197,10 +201,11 @@ class CameraRenderer:
         haze = np.clip((distance - self._fog[0]) / (self._fog[1] - self._fog[0]), 0.0, 1.0)[..., None]  # (K, V, 1)
         hazed = (1.0 - haze) * colors[None] + haze * np.array(palette.SKY_HORIZON, np.float64)
         outlined = np.ones(len(corners), bool) if boxes.outlined is None else np.asarray(boxes.outlined, bool)
-        for k, v in zip(*np.nonzero(visible)):
-            shown = lamp_shown[k, v]
-            out[k].append((distance[k, v], _BoxView(cam_pts[k, v], None if straddles[k, v] else fixed[k, v], front[k, v], hazed[k, v], int(rows[v]),
-                                                    lamp_pts[k, v][shown], lamp_colour[v][shown], bool(outlined[v]))))
+        ks, vs = np.nonzero(visible)  # gathered for all views at once: numpy's per-call cost, once
+        views = zip(ks.tolist(), distance[ks, vs].tolist(), cam_pts[ks, vs], fixed[ks, vs], straddles[ks, vs].tolist(), front[ks, vs],
+                    hazed[ks, vs], rows[vs].tolist(), lamp_pts[ks, vs], lamp_shown[ks, vs], lamp_colour[vs], outlined[vs].tolist())
+        for k, d, pts, px_fixed, straddle, faces, colour, row, lamps, shown, lamp_rgb, edged in views:
+            out[k].append((d, _BoxView(pts, None if straddle else px_fixed, faces, colour, row, lamps[shown], lamp_rgb[shown], edged)))
         return [[view for _, view in sorted(views, key=lambda d: -d[0])] for views in out]
 
     def _lamps(self, boxes: Boxes, front: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -229,8 +234,8 @@ class CameraRenderer:
                     polygons.append(np.rint(uvw[:, :2] / uvw[:, 2:3] * 8).astype(np.int32))
                     faces_kept.append(i)
             faces = np.array(faces_kept, int)
-        for polygon, shade in zip(polygons, _FACE_SHADE[faces]):
-            cv2.fillPoly(img, [polygon], (view.color * shade).tolist(), cv2.LINE_AA, 3)
+        for polygon, colour in zip(polygons, (_FACE_SHADE[faces, None] * view.color).tolist()):
+            cv2.fillPoly(img, [polygon], colour, cv2.LINE_AA, 3)
         if view.outlined:
             cv2.polylines(img, polygons, True, (view.color * _EDGE_SHADE).tolist(), 1, cv2.LINE_AA, 3)
         if len(view.lamps):
@@ -243,8 +248,7 @@ class CameraRenderer:
                 _paint_plane_depth(depth, cam.rays, view.corners[_FACE_INDEX[i]], polygon / 8.0, (img.shape[1], img.shape[0]))
 
 
-@dataclass(frozen=True)
-class _BoxView:
+class _BoxView(NamedTuple):  # a tuple: made for every box in every camera at every step
     corners: np.ndarray  # (8, 3) camera frame
     fixed_corners: np.ndarray | None  # (8, 2) cv2 fixed-point pixels; None when clipped
     front: np.ndarray  # (5,) bool: faces turned towards the camera

@@ -14,6 +14,8 @@ f = 114.3 px, the back camera f = 56.0 px; at 800 x 450, 571.3 and 280.1 px.
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -68,20 +70,21 @@ def lamp_colours(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def draw_lamps(img: np.ndarray, K: np.ndarray, centres: np.ndarray, colours: np.ndarray) -> None:
     """Draw lamps at camera-frame ``centres`` (n, 3), all in front of the camera."""
     h, w = img.shape[:2]
-    for (x, y, z), colour in zip(centres, colours):
-        u, v = K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2]
-        hu, hv = LAMP_SIZE[0] * K[0, 0] / z / 2, LAMP_SIZE[1] * K[1, 1] / z / 2
+    fu, cu, fv, cv = float(K[0, 0]), float(K[0, 2]), float(K[1, 1]), float(K[1, 2])  # Python floats: same arithmetic, cheaper
+    for (x, y, z), colour in zip(centres.tolist(), colours.tolist()):
+        u, v = fu * x / z + cu, fv * y / z + cv
+        hu, hv = LAMP_SIZE[0] * fu / z / 2, LAMP_SIZE[1] * fv / z / 2
         x0, x1 = _covered(u, hu)
         y0, y1 = _covered(v, hv)
         if x1 < 0 or y1 < 0 or x0 >= w or y0 >= h:
             continue
-        cv2.rectangle(img, (x0, y0), (x1, y1), tuple(float(c) for c in colour), thickness=cv2.FILLED)
+        cv2.rectangle(img, (x0, y0), (x1, y1), tuple(colour), thickness=cv2.FILLED)
 
 
 def _covered(centre: float, half: float) -> tuple[int, int]:
     """First and last pixel whose centres lie within ``half`` of ``centre``; at least the
     pixel under the centre."""
-    lo, hi = int(np.ceil(centre - half)), int(np.floor(centre + half))
+    lo, hi = math.ceil(centre - half), math.floor(centre + half)
     if hi < lo:
-        lo = hi = int(np.floor(centre + 0.5))
+        lo = hi = math.floor(centre + 0.5)
     return lo, hi
