@@ -37,9 +37,11 @@ class PredictionInputs:
     vector_map: VectorMap | None = None  # with laplace_scale only if map_uncertainty is asked for
     bev: np.ndarray | None = None  # (C, H, W) BEV features from the perception module
     cameras: CameraFrame | None = None
-    # Privileged: the turn indicator each history row has switched on (bevenv.signals codes),
-    # read from the world state, for oracles that bound what the lamps can tell.
+    # Privileged, for oracles that bound what the lamps can tell (the "signals" input): what
+    # each history row's lamps show now, read from the world state: the turn indicator
+    # switched on (bevenv.signals codes) and whether its brake lights are on.
     signals: np.ndarray | None = None  # (N,) int8
+    braking: np.ndarray | None = None  # (N,) bool
 
 
 class Predictor(abc.ABC):

@@ -70,10 +70,12 @@ def _map_view(vmap: VectorMap, uncertainty: bool, source: str, predictor: str) -
     raise ValueError(f"predictor {predictor!r} requires map_uncertainty but the perception decoder gave no laplace_scale")
 
 
-def history_signals(history: AgentHistory, world_state: WorldState) -> np.ndarray:
-    """(N,) int8: the indicator each history row has switched on now (0 where absent)."""
+def history_cue(history: AgentHistory, world_state: WorldState, cue: str) -> np.ndarray:
+    """(N,): a per-vehicle field of the world state ("signal", "braking") for each history
+    row now (0 / False where the vehicle is absent)."""
     rows = world_state.index_of(history.track_ids)
-    return np.where(rows >= 0, world_state.signal[np.maximum(rows, 0)], 0).astype(np.int8)
+    values = getattr(world_state, cue)
+    return np.where(rows >= 0, values[np.maximum(rows, 0)], 0).astype(values.dtype)
 
 
 class ForecastingModule:
@@ -179,7 +181,8 @@ class ForecastingModule:
             vector_map=_map_view(vmap, "map_uncertainty" in needs, self.map_source, name) if needs & MAP_INPUTS else None,
             bev=bev if "bev" in needs else None,
             cameras=cameras if "cameras" in needs else None,
-            signals=history_signals(history, world_state) if "signals" in needs else None,
+            signals=history_cue(history, world_state, "signal") if "signals" in needs else None,
+            braking=history_cue(history, world_state, "braking") if "signals" in needs else None,
         )
 
 

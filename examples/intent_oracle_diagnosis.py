@@ -6,7 +6,8 @@ For every target with its full 2 s history and 3 s future (ego on autopilot, GT 
 lane following's six modes: the *true branch* is the mode whose path (speed ignored) lies
 nearest the true future (mean distance of the true positions to its polyline, extended 30 m
 straight). Prints K=1 FDE of lane following and of intent_oracle, of the true branch at lane
-following's speed, the true end point's distance from that branch (true speed), minFDE_6,
+following's speed, the true end point's distance from that branch (true speed), both minFDE_6,
+K=1 FDE where brake lights are on and off,
 how often each first mode is on the true branch (all its points within 1.5 m of it), and how
 often the target signals.
 """
@@ -69,7 +70,8 @@ def episode_samples(scenario: str, seed: int) -> list[dict]:
             on_branch = lambda mode: bool(polyline_distance(mode, paths[branch]).max() < SAME_BRANCH_M)
             fde = np.linalg.norm(lf.trajectories[i, :, -1] - truth[-1], axis=-1)
             row = state.index_of(np.array([tid]))[0]
-            rows.append({"lf": fde[0], "oracle": np.linalg.norm(oracle.trajectories[i, 0, -1] - truth[-1]), "min6": fde.min(),
+            oracle_fde = np.linalg.norm(oracle.trajectories[i, :, -1] - truth[-1], axis=-1)
+            rows.append({"lf": fde[0], "oracle": oracle_fde[0], "min6": fde.min(), "oracle_min6": oracle_fde.min(),
                          "branch_lf_speed": fde[branch], "branch_true_speed": polyline_distance(truth[-1:], paths[branch])[0],
                          "lf_on_branch": on_branch(lf.trajectories[i, 0]), "oracle_on_branch": on_branch(oracle.trajectories[i, 0]),
                          "signal": state.signal[row] > 0, "braking": bool(state.braking[row])})
@@ -85,7 +87,11 @@ def main(scenario: str, episodes: str, first_seed: str) -> None:
     wrong, signal = a["lf_on_branch"] == 0, a["signal"] == 1
     print(f"{scenario}, seeds {first_seed}+{episodes}: {len(rows)} samples")
     print(f"K=1 FDE: lane following {lf:.3f}, intent_oracle {change(a['oracle'].mean())}")
-    print(f"true branch at lane following's speed {change(a['branch_lf_speed'].mean())}, at the true speed {a['branch_true_speed'].mean():.3f}; minFDE_6 {a['min6'].mean():.3f}")
+    print(f"true branch at lane following's speed {change(a['branch_lf_speed'].mean())}, at the true speed {a['branch_true_speed'].mean():.3f}")
+    print(f"minFDE_6: lane following {a['min6'].mean():.3f}, intent_oracle {a['oracle_min6'].mean():.3f} ({100 * (a['oracle_min6'].mean() / a['min6'].mean() - 1):+.1f} %)")
+    braking = a["braking"] == 1
+    print(f"K=1 FDE where the brake lights are on ({braking.mean():.3f} of samples): lane following {a['lf'][braking].mean():.3f}, intent_oracle {a['oracle'][braking].mean():.3f}; "
+          f"off: {a['lf'][~braking].mean():.3f}, {a['oracle'][~braking].mean():.3f}")
     print(f"first mode on the true branch: lane following {a['lf_on_branch'].mean():.3f}, intent_oracle {a['oracle_on_branch'].mean():.3f}")
     print(f"wrong branch: {wrong.mean():.3f} of samples, {a['lf'][wrong].sum() / a['lf'].sum():.3f} of the K=1 error, signalling in {signal[wrong].mean():.3f}")
     print(f"signalling: {signal.mean():.3f} of samples; on the true branch there: lane following {a['lf_on_branch'][signal].mean():.3f}, "

@@ -1,4 +1,4 @@
-"""intent_oracle: lane following's signalled branch first, from the true indicators."""
+"""intent_oracle: lane following's signalled branch first, timed by the brake lights, from the true lamps."""
 
 import numpy as np
 import pytest
@@ -9,7 +9,10 @@ from bevenv.signals import LEFT, NONE, RIGHT
 from bevenv.types import FUTURE_STEPS, Forecast
 from bevenv.world import WorldState
 from bevenv.wrappers import ForecastingModule
-from bevenv.agents.predictors.intent_oracle import PROMOTED_PROBABILITY, leftward_shift, promote_signalled
+from bevenv.agents.predictors.intent_oracle import (BRAKING_DECELERATION, PROMOTED_PROBABILITY, cue_distances, first_mode_retimed,
+                                                   leftward_shift, promote_signalled, retime)
+from bevenv.predictor import PredictionInputs, validate_forecast
+from test_predictors import lane, make_map, straight_history
 
 
 def _three_branches() -> Forecast:
@@ -78,3 +81,48 @@ def test_the_module_needs_the_world_state_for_it():
         module(obs)
     out = module(obs, WorldState.from_dict(info["world_state"]))
     assert out.forecasts["oracle"].trajectories.shape[1:] == (6, FUTURE_STEPS, 2)
+
+
+def test_cue_distances_hand_worked():
+    """10 m/s braking at 2 m/s^2: 10 t - t^2 (21 m after 3 s); 2 m/s braking stands after 1 s
+    (1 m); 5 m/s with dark brake lights holds its speed (15 m)."""
+    d = cue_distances(np.array([10.0, 2.0, 5.0]), np.array([True, True, False]), np.zeros(3, np.int64))
+    t = np.arange(1, FUTURE_STEPS + 1) * 0.1
+    np.testing.assert_allclose(d[0], 10 * t - t ** 2)
+    np.testing.assert_allclose(d[1, -1], 1.0)
+    np.testing.assert_allclose(d[2], 5 * t)
+    assert BRAKING_DECELERATION == 2.0
+
+
+def test_retime_follows_the_path_then_goes_straight():
+    """A path 10 m up +y then 10 m along +x: 5 m -> (0, 5); 15 m -> (5, 10); 25 m, past its
+    end, straight on along +x -> (15, 10). A path that never leaves the start goes along yaw."""
+    path = np.array([[0.0, 5.0], [0.0, 10.0], [5.0, 10.0], [10.0, 10.0]])
+    np.testing.assert_allclose(retime(path, np.zeros(2), 0.0, np.array([5.0, 15.0, 25.0])), [[0, 5], [5, 10], [15, 10]], atol=1e-12)
+    np.testing.assert_allclose(retime(np.zeros((4, 2)), np.zeros(2), np.pi / 2, np.array([0.0, 2.0])), [[0, 0], [0, 2]], atol=1e-12)
+
+
+def test_the_retimed_mode_goes_first_and_the_untimed_ones_follow():
+    f = _three_branches()
+    distances = np.full((1, FUTURE_STEPS), 3.0)  # stands 3 m up its path after the first step
+    out = first_mode_retimed(f, np.zeros((1, 2)), np.array([np.pi / 2]), distances)
+    np.testing.assert_allclose(out.trajectories[0, 0, -1], [0.0, 3.0], atol=1e-6)
+    np.testing.assert_allclose(out.trajectories[0, 1:], f.trajectories[0, :-1])  # the last mode dropped
+    np.testing.assert_allclose(out.probabilities[0], [0.5, 0.5 * 0.5 / 0.95, 0.5 * 0.2 / 0.95, 0.5 * 0.1 / 0.95, 0.5 * 0.1 / 0.95, 0.5 * 0.05 / 0.95])
+
+
+@pytest.mark.parametrize("speed, accel, braking, ahead", [
+    (10.0, -2.0, True, 21.0),  # brake lights on: 10 t - t^2 after 3 s
+    (10.0, -2.0, False, 30.0),  # lights off: it holds 10 m/s, whatever the history's slowing says
+    (0.0, 0.0, True, 0.0),  # standing (lights on): it stays, even signalling a turn
+])
+def test_the_first_mode_is_timed_by_the_brake_lights(speed, accel, braking, ahead):
+    """A target at (1, 2) heading +y on a straight lane x = 1 (ego frame), with a branch to
+    the right; signalling right."""
+    history = straight_history(speed=speed, accel=accel)
+    vmap = make_map(lane([[1.0, -40.0], [1.0, 60.0]]), lane([[1.0, 2.0], [6.0, 12.0], [20.0, 14.0]]))
+    inputs = PredictionInputs(history, history.track_ids, vector_map=vmap, signals=np.array([RIGHT], np.int8), braking=np.array([braking]))
+    forecast = validate_forecast(make_predictor("intent_oracle").predict(inputs), "intent_oracle", history.track_ids)
+    end = forecast.trajectories[0, 0, -1]
+    travelled = np.linalg.norm(np.diff(np.vstack([[1.0, 2.0], forecast.trajectories[0, 0]]), axis=0), axis=1).sum()
+    assert abs(travelled - ahead) < 0.05 and (ahead > 0 or np.abs(end - [1.0, 2.0]).max() < 1e-3)

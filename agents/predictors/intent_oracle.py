@@ -1,14 +1,22 @@
-"""``intent_oracle``: lane following told which way each driver signals (privileged).
+"""``intent_oracle``: lane following told what every driver's lamps show (privileged).
 
-It reads the ground-truth turn indicators (``PredictionInputs.signals``, from the world
-state: exactly what the lamps show, never-signalling and late drivers included) and runs
-lane following on the given map. For a target signalling left or right it promotes, among
-the modes lane following gives any probability, the one that ends furthest to that side
-(measured across the target's heading), if it ends at least SIGNALLED_SHIFT metres further
-that way than lane following's own first choice: the branch into the signalled lane,
-junction arm or roundabout exit. That mode becomes the first, with PROMOTED_PROBABILITY;
-the others keep their order and share the rest. Targets not signalling, or whose first
-choice already goes furthest that way, keep lane following's forecast.
+It reads the ground-truth lamps of each target now (``PredictionInputs.signals`` and
+``braking``, from the world state: exactly what the cameras show, never-signalling and late
+drivers included; never the future) and runs lane following on the given map. Then:
+
+- **Branch** (turn indicators): for a target signalling left or right it promotes, among
+  the modes lane following gives any probability, the one that ends furthest to that side
+  (measured across the target's heading), if it ends at least SIGNALLED_SHIFT metres
+  further that way than lane following's own first choice: the branch into the signalled
+  lane, junction arm or roundabout exit. That mode becomes the first, with
+  PROMOTED_PROBABILITY; the others keep their order and share the rest.
+- **Speed** (brake lights): the first mode is re-timed along its own path
+  (:func:`retime`): a target whose brake lights are on slows at BRAKING_DECELERATION until
+  it stands (a standing one, whose lights are on, stays); one whose lights are off holds
+  its current speed (it is not braking: lane following's acceleration, fitted over the
+  last second, keeps braking that has ended). It goes first with the first mode's
+  probability; lane following's modes follow (the last one dropped), so the untimed
+  branch stays among the six.
 
 It is an upper bound on what the cues can give a predictor that sees them through the
 cameras, not a predictor for deployment: it needs the simulator's ground truth.
@@ -20,12 +28,17 @@ import numpy as np
 
 from ...predictor import PredictionInputs, Predictor, register_predictor
 from ...signals import LEFT, RIGHT
-from ...types import Forecast
-from .kinematic import target_rows
+from ...types import FUTURE_STEPS, STEP_SECONDS, Forecast
+from .kinematic import _clipped_ramp_integral, motion_state, target_rows
 from .lane_following import LaneFollowingPredictor
 
 SIGNALLED_SHIFT = 1.5  # m: how much further to the signalled side a branch must end
 PROMOTED_PROBABILITY = 0.9
+# m/s^2 while the brake lights are on (twice their threshold in bevenv.signals). Chosen, with
+# "lights off: constant speed" (against lane following's fitted acceleration and -0.5 m/s^2),
+# for K=1 on the training seeds 0-4 of Intersection among 1, 1.5, 2, 3, 4, 6 and 8 m/s^2
+# (1.5 and 2 within 0.5 % of each other); never on the test seeds the docs report.
+BRAKING_DECELERATION = 2.0
 
 
 def leftward_shift(trajectories: np.ndarray, xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -59,9 +72,48 @@ def promote_signalled(forecast: Forecast, signal: np.ndarray, xy: np.ndarray, ya
     return Forecast(forecast.track_ids, traj, prob)
 
 
+def cue_distances(speed: np.ndarray, braking: np.ndarray, lag: np.ndarray) -> np.ndarray:
+    """(n, FUTURE_STEPS) metres travelled by each future step as the brake lights say: slowing
+    at BRAKING_DECELERATION to a stop where they are on, at constant speed where off."""
+    accel = np.where(braking, -BRAKING_DECELERATION, 0.0)[:, None]
+    t = (np.asarray(lag)[:, None] + np.arange(1, FUTURE_STEPS + 1)[None]) * STEP_SECONDS
+    return _clipped_ramp_integral(np.asarray(speed, np.float64)[:, None], accel, np.zeros_like(t), t)
+
+
+def retime(path: np.ndarray, start: np.ndarray, yaw: float, distances: np.ndarray) -> np.ndarray:
+    """(T, 2) the points ``distances`` metres along the polyline from ``start`` through
+    ``path`` (a mode's (T, 2) positions), straight on past its end (along its last segment,
+    or along ``yaw`` if it never leaves the start)."""
+    points = np.vstack([start, path])
+    step = np.sqrt((np.diff(points, axis=0) ** 2).sum(-1))
+    moved = np.flatnonzero(step > 1e-9)
+    if len(moved) == 0:
+        return start + distances[:, None] * np.array([np.cos(yaw), np.sin(yaw)])
+    points = points[np.r_[0, moved + 1]]
+    arc = np.r_[0.0, np.cumsum(step[moved])]
+    ahead = (points[-1] - points[-2]) / step[moved[-1]]
+    beyond = np.maximum(distances - arc[-1], 0.0)
+    inside = np.minimum(distances, arc[-1])
+    along = np.stack([np.interp(inside, arc, points[:, 0]), np.interp(inside, arc, points[:, 1])], axis=-1)
+    return along + beyond[:, None] * ahead
+
+
+def first_mode_retimed(forecast: Forecast, start: np.ndarray, yaw: np.ndarray, distances: np.ndarray) -> Forecast:
+    """Each target's first mode re-timed to ``distances`` (n, T) goes first, with the first
+    mode's probability; the original modes follow, the last dropped, sharing the rest."""
+    traj, prob = forecast.trajectories.astype(np.float64), forecast.probabilities.astype(np.float64)
+    timed = np.stack([retime(traj[i, 0], start[i], yaw[i], distances[i]) for i in range(len(traj))]).reshape(traj[:, 0].shape)
+    rest = prob[:, :-1]
+    total = rest.sum(axis=1, keepdims=True)
+    share = np.where(total > 0, rest / np.where(total > 0, total, 1.0), 1.0 / rest.shape[1])
+    first = prob[:, :1]
+    return Forecast(forecast.track_ids, np.concatenate([timed[:, None], traj[:, :-1]], axis=1),
+                    np.concatenate([first, (1.0 - first) * share], axis=1))
+
+
 @register_predictor("intent_oracle")
 class IntentOraclePredictor(Predictor):
-    """Lane following that puts each signalling driver's signalled branch first (privileged)."""
+    """Lane following with each driver's signalled branch first, timed by its brake lights (privileged)."""
 
     name = "intent_oracle"
     requires = frozenset({"history", "vector_map", "signals"})
@@ -74,5 +126,6 @@ class IntentOraclePredictor(Predictor):
         if len(inputs.target_ids) == 0:
             return forecast
         rows = target_rows(inputs.history, inputs.target_ids)
-        h = inputs.history
-        return promote_signalled(forecast, inputs.signals[rows], h.xy[rows, -1].astype(np.float64), h.heading[rows, -1].astype(np.float64))
+        state = motion_state(inputs.history, rows)
+        branched = promote_signalled(forecast, inputs.signals[rows], state.xy, state.yaw)
+        return first_mode_retimed(branched, state.xy, state.yaw, cue_distances(state.speed, inputs.braking[rows], state.lag))
