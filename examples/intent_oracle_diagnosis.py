@@ -7,7 +7,8 @@ lane following's six modes: the *true branch* is the mode whose path (speed igno
 nearest the true future (mean distance of the true positions to its polyline, extended 30 m
 straight). Prints K=1 FDE of lane following and of intent_oracle, of the true branch at lane
 following's speed, the true end point's distance from that branch (true speed), both minFDE_6,
-K=1 FDE where brake lights are on and off,
+K=1 FDE where brake lights are on and off, two ablations (lane following's first mode at constant
+speed; the oracle with the brake lights hidden),
 how often each first mode is on the true branch (all its points within 1.5 m of it), and how
 often the target signals.
 """
@@ -18,7 +19,8 @@ import warnings
 import numpy as np
 
 from bevenv import frames
-from bevenv.agents.predictors.intent_oracle import IntentOraclePredictor
+from bevenv.agents.predictors.intent_oracle import IntentOraclePredictor, cue_distances, first_mode_retimed, promote_signalled
+from bevenv.agents.predictors.kinematic import motion_state, target_rows
 from bevenv.agents.predictors.lane_following import LaneFollowingPredictor
 from bevenv.env import BevEnv
 from bevenv.observation import agent_history
@@ -58,6 +60,13 @@ def episode_samples(scenario: str, seed: int) -> list[dict]:
     for t in range(len(steps) - FUTURE_STEPS):
         state, forecasts, history = steps[t]
         lf, oracle = forecasts["lf"], forecasts["oracle"]
+        # Ablations: lane following's first mode at constant speed (no cue), and the oracle with
+        # the brake lights hidden (indicators only, constant speed).
+        motion = motion_state(history, target_rows(history, lf.track_ids))
+        steady = cue_distances(motion.speed, np.zeros(len(lf.track_ids), bool), motion.lag)
+        lf_steady = first_mode_retimed(lf, motion.xy, motion.yaw, steady)
+        signals = state.signal[np.maximum(state.index_of(lf.track_ids), 0)]
+        indicators_only = first_mode_retimed(promote_signalled(lf, signals, motion.xy, motion.yaw), motion.xy, motion.yaw, steady)
         to_ego = frames.world_to_ego_matrix(state.xy[0], state.heading[0])
         for i, tid in enumerate(lf.track_ids):
             h = int(np.flatnonzero(history.track_ids == tid)[0])
@@ -71,7 +80,9 @@ def episode_samples(scenario: str, seed: int) -> list[dict]:
             fde = np.linalg.norm(lf.trajectories[i, :, -1] - truth[-1], axis=-1)
             row = state.index_of(np.array([tid]))[0]
             oracle_fde = np.linalg.norm(oracle.trajectories[i, :, -1] - truth[-1], axis=-1)
-            rows.append({"lf": fde[0], "oracle": oracle_fde[0], "min6": fde.min(), "oracle_min6": oracle_fde.min(),
+            rows.append({"lf": fde[0], "oracle": oracle_fde[0],
+                         "lf_steady": np.linalg.norm(lf_steady.trajectories[i, 0, -1] - truth[-1]),
+                         "indicators_only": np.linalg.norm(indicators_only.trajectories[i, 0, -1] - truth[-1]), "min6": fde.min(), "oracle_min6": oracle_fde.min(),
                          "branch_lf_speed": fde[branch], "branch_true_speed": polyline_distance(truth[-1:], paths[branch])[0],
                          "lf_on_branch": on_branch(lf.trajectories[i, 0]), "oracle_on_branch": on_branch(oracle.trajectories[i, 0]),
                          "signal": state.signal[row] > 0, "braking": bool(state.braking[row])})
@@ -87,6 +98,8 @@ def main(scenario: str, episodes: str, first_seed: str) -> None:
     wrong, signal = a["lf_on_branch"] == 0, a["signal"] == 1
     print(f"{scenario}, seeds {first_seed}+{episodes}: {len(rows)} samples")
     print(f"K=1 FDE: lane following {lf:.3f}, intent_oracle {change(a['oracle'].mean())}")
+    print(f"  ablations: lane following at constant speed {change(a['lf_steady'].mean())}, "
+          f"intent_oracle without brake lights (constant speed) {change(a['indicators_only'].mean())}")
     print(f"true branch at lane following's speed {change(a['branch_lf_speed'].mean())}, at the true speed {a['branch_true_speed'].mean():.3f}")
     print(f"minFDE_6: lane following {a['min6'].mean():.3f}, intent_oracle {a['oracle_min6'].mean():.3f} ({100 * (a['oracle_min6'].mean() / a['min6'].mean() - 1):+.1f} %)")
     braking = a["braking"] == 1

@@ -35,9 +35,11 @@ from .lane_following import LaneFollowingPredictor
 SIGNALLED_SHIFT = 1.5  # m: how much further to the signalled side a branch must end
 PROMOTED_PROBABILITY = 0.9
 # m/s^2 while the brake lights are on (twice their threshold in bevenv.signals). Chosen, with
-# "lights off: constant speed" (against lane following's fitted acceleration and -0.5 m/s^2),
-# for K=1 on the training seeds 0-4 of Intersection among 1, 1.5, 2, 3, 4, 6 and 8 m/s^2
-# (1.5 and 2 within 0.5 % of each other); never on the test seeds the docs report.
+# "lights off: constant speed" (against lane following's fitted acceleration, clipped
+# variants of it and -0.5 m/s^2), for K=1 on the training seeds 0-4 of Intersection among 1,
+# 1.5, 2, 3, 4, 6 and 8 m/s^2 (1.5 and 2 within 0.5 % of each other); never on the test
+# seeds the docs report. It is a rule, not a bound: on Town's training seeds 0-2 it is 11.5 %
+# worse at K=1 than lane following (Town's drivers speed up out of junctions, lights dark).
 BRAKING_DECELERATION = 2.0
 
 
