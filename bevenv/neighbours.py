@@ -101,7 +101,10 @@ class IndexedRoad(Road):
         (margin NEIGHBOUR_MARGIN): their rows in the snapshot, in road order, and their
         longitudinal coordinates on it. Once per lane and snapshot: positions do not change
         between road steps, so every query of the step would compute the same floats."""
-        objects, positions, searchable = self._snapshot()
+        return self._on_lane(lane, *self._snapshot())
+
+    def _on_lane(self, lane, objects: list, positions: np.ndarray, searchable: np.ndarray) -> tuple[list[int], list[float]]:
+        """:meth:`on_lane_objects` of a snapshot just taken."""
         found = self._index_lanes.get(lane)
         if found is None:
             rows, coords = [], []
@@ -123,11 +126,12 @@ class IndexedRoad(Road):
             return None, None
         lanes = search_lanes(self, lane_index)
         s = lanes[0][0].local_coordinates(vehicle.position)[0]
-        objects = self._snapshot()[0]
+        snapshot = self._snapshot()
+        objects = snapshot[0]
         # Each object counts on the first search lane it is on, as in highway-env's loop.
         first: dict[int, float] = {}
         for lane, offset in lanes:
-            for i, s_v in zip(*self.on_lane_objects(lane)):
+            for i, s_v in zip(*self._on_lane(lane, *snapshot)):
                 first.setdefault(i, s_v + offset)
         s_front = s_rear = v_front = v_rear = None
         for i, s_v in (sorted(first.items()) if len(lanes) > 1 else first.items()):  # road order
