@@ -32,16 +32,22 @@ class SimBenchRow:
     raw_ms: dict[str, float]  # by image size label: the raw twin of that run
     bevenv_ms: dict[str, float]
     render_ms: dict[str, float]
+    raw_cpu_ms: dict[str, float]  # the same steps' thread CPU time (a busy machine's preemption left out)
+    bevenv_cpu_ms: dict[str, float]
 
     def ratio(self, label: str) -> float:
         return self.bevenv_ms[label] / self.raw_ms[label]
 
+    def cpu_ratio(self, label: str) -> float:
+        return self.bevenv_cpu_ms[label] / self.raw_cpu_ms[label]
 
-def _lockstep(envs: dict, steps: int, seed: int) -> dict[str, tuple[float, float, float]]:
-    """Step envs side by side on the same traffic: median (step ms, render ms, sim ms) per env
-    (render and sim are NaN for raw highway-env, which has no such timings)."""
+
+def _lockstep(envs: dict, steps: int, seed: int) -> dict[str, tuple[float, float, float, float]]:
+    """Step envs side by side on the same traffic: median (step ms, render ms, sim ms, step
+    thread CPU ms) per env (render and sim are NaN for raw highway-env, which has no such timings)."""
     action = idle_action(envs["raw"].action_space)
     times = {key: [] for key in envs}
+    cpu = {key: [] for key in envs}
     render = {key: [] for key in envs}
     sim = {key: [] for key in envs}
     for env in envs.values():
@@ -50,9 +56,10 @@ def _lockstep(envs: dict, steps: int, seed: int) -> dict[str, tuple[float, float
     for _ in range(steps):
         done = False
         for key, env in envs.items():
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.thread_time()
             _, _, terminated, truncated, _ = env.step(action)
             times[key].append(time.perf_counter() - start)
+            cpu[key].append(time.thread_time() - start_cpu)
             render[key].append(getattr(env, "last_timings", {}).get("render", np.nan))
             sim[key].append(getattr(env, "last_timings", {}).get("sim", np.nan))
             done |= terminated or truncated
@@ -60,23 +67,25 @@ def _lockstep(envs: dict, steps: int, seed: int) -> dict[str, tuple[float, float
             episode += 1
             for env in envs.values():
                 env.reset(seed=seed + episode)
-    return {key: (float(np.median(times[key])) * 1e3, float(np.median(render[key])), float(np.median(sim[key]))) for key in envs}
+    return {key: (float(np.median(times[key])) * 1e3, float(np.median(render[key])), float(np.median(sim[key])),
+                  float(np.median(cpu[key])) * 1e3) for key in envs}
 
 
 def bench_scenario(name: str, steps: int, seed: int = 0, sizes: dict[str, tuple[int, int]] | None = None) -> SimBenchRow:
     """Each image size is timed against its own raw twin, so a big image's memory traffic
     never slows the small one down."""
     sizes = sizes or {"default": DEFAULT_IMAGE_SIZE, "nuscenes": NUSCENES_LIKE_IMAGE_SIZE}
-    raw_ms, bev_ms, render_ms = {}, {}, {}
+    raw_ms, bev_ms, render_ms, raw_cpu, bev_cpu = {}, {}, {}, {}, {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for label, size in sizes.items():
             bev = BevEnv(name, image_size=size)
             raw = bev._make_simulator()  # the same highway-env config, bare
             med = _lockstep({"raw": raw, "bevenv": bev}, steps, seed)
-            raw_ms[label], (bev_ms[label], render_ms[label], _) = med["raw"][0], med["bevenv"]
+            raw_ms[label], raw_cpu[label] = med["raw"][0], med["raw"][3]
+            bev_ms[label], render_ms[label], _, bev_cpu[label] = med["bevenv"]
             bev.close()
-    return SimBenchRow(scenario=name, raw_ms=raw_ms, bevenv_ms=bev_ms, render_ms=render_ms)
+    return SimBenchRow(scenario=name, raw_ms=raw_ms, bevenv_ms=bev_ms, render_ms=render_ms, raw_cpu_ms=raw_cpu, bevenv_cpu_ms=bev_cpu)
 
 
 def run_sim_bench(scenarios: list[str] | None = None, steps: int = 200, seed: int = 0) -> list[SimBenchRow]:
@@ -98,6 +107,9 @@ def format_sim_bench(rows: list[SimBenchRow]) -> str:
         )
     lines.append("medians of per-step times (ms); each bevenv size stepped in lock-step with a raw highway-env twin")
     lines.append("on the same traffic (raw ms shown for the default-size pair); render = all cameras, ms")
+    lines.append("ratios of the steps' thread CPU time (a busy machine's preemption left out): " + ", ".join(
+        f"{r.scenario} {r.cpu_ratio('default'):.2f}x / {r.cpu_ratio('nuscenes'):.2f}x" for r in rows)
+        + f"; load average {', '.join(f'{v:.1f}' for v in os.getloadavg())}")
     return "\n".join(lines)
 
 
