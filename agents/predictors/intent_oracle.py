@@ -18,8 +18,9 @@ drivers included; never the future) and runs lane following on the given map. Th
   probability; lane following's modes follow (the last one dropped), so the untimed
   branch stays among the six.
 
-It is an upper bound on what the cues can give a predictor that sees them through the
-cameras, not a predictor for deployment: it needs the simulator's ground truth.
+It measures what the cues can give a predictor that sees them through the cameras (a rule,
+not a proven bound: on Town it is worse than lane following at K=1, docs/world.md), not a
+predictor for deployment: it needs the simulator's ground truth.
 """
 
 from __future__ import annotations
