@@ -170,19 +170,29 @@ def _vs_lane_following(sides: dict, gt_row: str, scenarios: Sequence[str], targe
             for s in scenarios for d in [compare(gt, lane, "all", s, HEADLINE)]]
 
 
+def validation_minfde(records: list[dict]) -> float | None:
+    """Mean over seeds of each run's best validation minFDE_6 (what picks a row, never the test
+    split); None unless every seed has one."""
+    vals = [r.get("train", {}).get("best_val_minFDE6") for r in records]
+    return None if not vals or any(v is None for v in vals) else float(np.mean(vals))
+
+
 def target_checks(results: dict, references: dict, scenarios: Sequence[str]) -> list[str]:
     """The issue's targets, each line saying met or missed with the numbers and intervals."""
     sides = {(config, row): side for config, row, side in table_sides(results, references)}
     lines = _vs_lane_following(sides, "gt-map", scenarios, "target <= -25%", lambda d: d.percent.value <= -25)
     gt = sides.get(("—", "gt-map"))
     if gt is not None:
-        camera = [(float(np.mean(seed_means(side.records, "all", ALL_SCENARIOS, HEADLINE))), side)
-                  for (config, row), side in sides.items() if row in ROWS and ROWS[row].needs_map_model]  # HiVT's
-        if camera:
-            _, best = min(camera, key=lambda t: t[0])
+        camera = [side for (config, row), side in sides.items() if row in ROWS and ROWS[row].needs_map_model]  # HiVT's
+        chosen = [(val, side) for side in camera if (val := validation_minfde(side.records)) is not None]
+        if chosen:
+            val, best = min(chosen, key=lambda t: t[0])
             d = compare(best, gt, "all", ALL_SCENARIOS, HEADLINE)
-            lines.append(f"- best camera-only row ({best.label}) vs gt-map, minFDE_6: {format_difference(d)} "
-                         f"(target <= +10%) — {_verdict(d.percent.value <= 10)}")
+            lines.append(f"- best camera-only row by validation ({best.label}, val minFDE_6 {val:.3f}) vs gt-map, "
+                         f"minFDE_6: {format_difference(d)} (target <= +10%) — {_verdict(d.percent.value <= 10)}")
+        elif camera:
+            lines.append("- best camera-only row: not chosen (no run has validation scores; it is chosen on "
+                         "validation, never on test)")
         if ("—", "none") in sides:
             d = compare(sides[("—", "none")], gt, "all", ALL_SCENARIOS, HEADLINE)
             lines.append(f"- none vs gt-map, minFDE_6: {format_difference(d)} (target: worse, interval above 0) — "

@@ -58,12 +58,14 @@ def test_training_subsets_are_nested_per_scenario_and_keep_each_scenario():
     assert training_subset(samples, 1 / 4) == quarter and training_subset(samples, 1.0) is samples
 
 
-def record(row, seed, fdes, counts=(2, 1, 3), scenarios=("Town", "Town", "Roundabout"), epochs=None):
-    """Per-episode sums whose per-agent minFDE_6 is ``fdes[e]`` in episode e."""
+def record(row, seed, fdes, counts=(2, 1, 3), scenarios=("Town", "Town", "Roundabout"), epochs=None, val=None):
+    """Per-episode sums whose per-agent minFDE_6 is ``fdes[e]`` in episode e; ``val`` the run's best validation minFDE_6."""
     entries = lambda: [{"episode": f"ep{e}", "scenario": scenarios[e], "n": counts[e],
                         **{m: fdes[e] * counts[e] * (0.5 if m == "minADE_6" else 1.0) for m in ("minADE_6", "minFDE_6")},
                         "MR_6": 0.0} for e in range(len(counts))]
     train = {"epochs": epochs[0], "best_epoch": epochs[1], "stopped_early": True} if epochs else {"steps": 5}
+    if val is not None:
+        train["best_val_minFDE6"] = val
     return {"row": row, "seed": seed, "train": train, "episodes": {"all": entries(), "ego": entries()}}
 
 
@@ -72,9 +74,9 @@ def fixture_results():
                   "lane_following": record("lane_following", 0, (4.0, 4.0, 4.0))}
     results = {
         (1.0, None, "gt-map"): [record("gt-map", s, (2.0, 2.0, 2.0), epochs=(12, 9)) for s in range(3)],
-        (1.0, "streammapnet", "baseline"): [record("baseline", s, (3.0, 3.0 + s / 10, 3.0)) for s in range(3)],
-        (1.0, "streammapnet", "bev"): [record("bev", s, (2.5, 2.5 + s / 10, 2.5)) for s in range(3)],
-        (1.0, "streammapnet", "unc"): [record("unc", s, (2.6, 3.4 + s / 10, 3.0)) for s in range(3)],
+        (1.0, "streammapnet", "baseline"): [record("baseline", s, (3.0, 3.0 + s / 10, 3.0), val=2.9) for s in range(3)],
+        (1.0, "streammapnet", "bev"): [record("bev", s, (2.5, 2.5 + s / 10, 2.5), val=2.4 + s / 10) for s in range(3)],
+        (1.0, "streammapnet", "unc"): [record("unc", s, (2.6, 3.4 + s / 10, 3.0), val=2.7) for s in range(3)],
     }
     return results, references
 
@@ -115,8 +117,22 @@ def test_targets_state_met_or_missed_with_intervals():
     results, references = fixture_results()
     checks = "\n".join(report.target_checks(results, references, ["Roundabout", "Town"]))
     assert "gt-map vs lane following, Town minFDE_6: **-50.0% [-50.0, -50.0]** (target <= -25%) — met" in checks
-    assert "best camera-only row (streammapnet bev) vs gt-map" in checks and "(target <= +10%) — MISSED" in checks
+    assert "best camera-only row by validation (streammapnet bev, val minFDE_6 2.500) vs gt-map" in checks
+    assert "(target <= +10%) — MISSED" in checks
     assert "streammapnet bev vs baseline, minFDE_6: **-16.6%" in checks and "anchor: -10.0%" in checks
+
+
+def test_the_best_camera_only_row_is_chosen_on_validation_never_on_test():
+    results, references = fixture_results()
+    # unc is the worst on test (3.1 a seed) but the best on validation: it is the one chosen
+    results[(1.0, "streammapnet", "unc")] = [record("unc", s, (3.1, 3.1, 3.1), val=2.0) for s in range(3)]
+    checks = "\n".join(report.target_checks(results, references, ["Town"]))
+    assert "best camera-only row by validation (streammapnet unc, val minFDE_6 2.000) vs gt-map, minFDE_6: **+55.0%" in checks
+    # a row with a seed lacking validation is not a candidate; with none left, nothing is chosen
+    for key in [k for k in results if k[1] == "streammapnet"]:
+        results[key][0]["train"].pop("best_val_minFDE6")
+    checks = "\n".join(report.target_checks(results, references, ["Town"]))
+    assert "best camera-only row: not chosen (no run has validation scores" in checks
 
 
 def test_seeds_that_scored_other_agents_are_refused():
@@ -255,4 +271,4 @@ def test_densetnt_strategies_are_compared_with_its_own_baseline_and_gt_map():
            "interval below 0) — met" in checks
     assert "streammapnet densetnt-bev-agents (strategy 3) vs densetnt-baseline, minFDE_6: **-20.0% [-20.0, -20.0]** " \
            "(the paper's anchor: -20.0%)" in checks
-    assert "best camera-only row (streammapnet bev)" in checks  # HiVT's rows only, as before
+    assert "best camera-only row by validation (streammapnet bev" in checks  # HiVT's rows only, as before
