@@ -312,7 +312,9 @@ def test_the_default_stack_is_committed_and_matches_the_makefile(pred_data):
     ckpt = torch.load(DEFAULT_CHECKPOINT, weights_only=True)
     makefile = (Path(__file__).resolve().parents[1] / "Makefile").read_text()
     assert f"PERCEPTION := checkpoints/{ckpt['perception']}.pt" in makefile  # the map model it was trained behind
-    assert ckpt["step"] == ckpt["train"]["steps"] and "minFDE_6" in ckpt["metrics"]["all scenarios"]["all"]
+    # a finished fixed-budget run, or a validated run's best checkpoint that says how it was chosen
+    assert ckpt["step"] == ckpt["train"]["steps"] or ckpt["best_val_minFDE6"] > 0
+    assert "minFDE_6" in ckpt["metrics"]["all scenarios"]["all"]
     predictor = make_predictor("hivt")
     root, features, _ = pred_data
     smp = next(s for s in load_samples(root, features, predictor.cfg.setup) if s.scored_mask.any())
