@@ -16,17 +16,18 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install --quiet -e ".[test]"
 	touch $@
 
-# The default stack: the best camera-only combination of the paper table
+# The default stack: the best camera-only row of the paper table by validation
 # (docs/prediction_table.md), i.e. the committed hivt checkpoint behind its map model.
+# --overwrite: runs/main is this target's own output, redone when the code or a checkpoint changed.
 PERCEPTION := checkpoints/streammapnet.pt
 STACK := hivt
 TEST_SEED := 2000000  # episode seeds of the test split (bevenv.dataset.SPLIT_SEED_OFFSET): never trained on
 
 run: setup
 	$(BEVENV) eval --scenarios Roundabout,Intersection,TownTest --predictors $(STACK),constant_velocity \
-		--perception $(PERCEPTION) --seed $(TEST_SEED) --episodes 2 --steps 120 --workers 2 --out runs/main
+		--perception $(PERCEPTION) --seed $(TEST_SEED) --episodes 2 --steps 120 --workers 2 --overwrite --out runs/main
 	$(BEVENV) eval --closed-loop --scenarios Roundabout,Intersection --predictors $(STACK),constant_velocity \
-		--perception $(PERCEPTION) --seed $(TEST_SEED) --latency none,300 --episodes 2 --steps 100 --workers 2 --out runs/main/closed_loop
+		--perception $(PERCEPTION) --seed $(TEST_SEED) --latency none,300 --episodes 2 --steps 100 --workers 2 --overwrite --out runs/main/closed_loop
 
 # The tests run with the Ray extra too, so the Ray backend's tests run rather than skip
 # (22 s more on a fresh venv, measured; the core install stays without Ray).
