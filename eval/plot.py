@@ -20,7 +20,7 @@ def line_plot(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], tit
     """RGB image of named (x, y) series with axes from 0, ticks and a legend."""
     w, h = size
     img = np.full((h, w, 3), 255, np.uint8)
-    left, right, top, bottom = 60, 20, 40, 50
+    left, right, top, bottom = 60, 40, 48, 50  # right: room for the last x tick's label
     xs = np.concatenate([np.asarray(x, float) for x, _ in series.values()])
     ys = np.concatenate([np.asarray(y, float) for _, y in series.values()])
     x_max, y_max = max(xs.max(), 1e-9), max(ys.max(), 1e-9) * 1.1
@@ -34,9 +34,9 @@ def line_plot(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], tit
         _text(img, f"{yv:.0f}" if y_max >= 10 else f"{yv:.1f}", (8, py(yv) + 4), 0.4)
         cv2.line(img, (px(xv), h - bottom), (px(xv), h - bottom + 4), (0, 0, 0), 1)
         _text(img, f"{xv:.0f}", (px(xv) - 8, h - bottom + 18), 0.4)
-    _text(img, title, (left, 24), 0.55)
+    _text(img, title, (left, 20), 0.55)
     _text(img, xlabel, (w // 2 - 60, h - 12))
-    _text(img, ylabel, (8, top - 10), 0.4)
+    _text(img, ylabel, (8, top - 8), 0.4)  # below the title
     for i, (name, (x, y)) in enumerate(series.items()):
         color = COLORS[i % len(COLORS)]
         pts = np.array([[px(a), py(b)] for a, b in zip(x, y)], np.int32)
