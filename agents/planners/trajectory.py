@@ -130,6 +130,11 @@ def reachable_by_braking(arc: np.ndarray, cap: np.ndarray, decel: float) -> np.n
     return np.where(arc[None, :] >= arc[:, None], ahead, np.inf).min(axis=1)
 
 
+def route_arc(route: dict, points: int) -> np.ndarray:
+    """(points,) arc lengths of the route's sampled points along its current lane."""
+    return np.arange(points) * float(route["spacing"])
+
+
 def speed_caps(observation: dict, path: Path, params: IDMParams) -> tuple[np.ndarray, np.ndarray]:
     """(arc lengths, speed caps) along ``path``: its curves (:meth:`Path.curve_speed_cap`) and
     the speed limits of the lanes the route's current lane leads into (``obs["route"]
@@ -139,7 +144,7 @@ def speed_caps(observation: dict, path: Path, params: IDMParams) -> tuple[np.nda
     route = observation.get("route") or {}
     limits = np.asarray(route.get("speed_limits", ()), np.float64)
     if np.isfinite(limits).any():
-        arc = np.arange(len(limits)) * float(route["spacing"])
+        arc = route_arc(route, len(limits))
         cap = np.minimum(cap, np.interp(path.arc, arc, reachable_by_braking(arc, limits, params.curve_decel)))
     return path.arc, cap
 
@@ -302,7 +307,7 @@ def junction_ahead(observation: dict, ego_s: float) -> tuple[float, float] | Non
     flags = np.asarray(route.get("junction", ()), bool)
     if not flags.any():
         return None
-    arc = np.arange(len(flags)) * float(route["spacing"])
+    arc = route_arc(route, len(flags))
     if flags[min(int(round(ego_s / float(route["spacing"]))), len(flags) - 1)]:
         return None  # inside one already
     ahead = np.flatnonzero(flags & (arc > ego_s))
