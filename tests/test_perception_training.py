@@ -102,6 +102,19 @@ def test_eval_map_uses_the_accumulator(dataset, monkeypatch):
     assert perfect["mAP"] == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize("name", ["maptrv2-cl", "streammapnet"])
+def test_eval_map_inference_path_scores_as_the_reference_forward(dataset, name):
+    cfg = tiny(name)
+    frames = MapFrames(dataset)
+    torch.manual_seed(0)
+    model = MapModel(cfg)
+    fast = evaluate_map(model, cfg, frames, progress=False)
+    reference = evaluate_map(model, cfg, frames, progress=False, fast=False)
+    keys = [k for k in reference if k.startswith(("AP_", "mAP"))]
+    assert keys and {k: fast[k] for k in keys} == pytest.approx({k: reference[k] for k in keys}, abs=1e-6)
+    assert fast["num_pred"] == reference["num_pred"] and sum(reference["num_pred"].values()) > 0
+
+
 def test_eval_map_reports_both_ap_variants_from_one_pass(dataset):
     from bevenv.agents.perception.evaluate import format_metrics
     from bevenv.eval.metrics import AP_VARIANTS

@@ -84,7 +84,8 @@ def _cmd_eval(args) -> int:
     model, cfg, ckpt = model_from_checkpoint(args.checkpoint)
     frames = MapFrames(args.data, progress=not args.quiet)
     metrics = evaluate_map(model, cfg, frames, score_threshold=args.score_threshold, max_frames=args.max_frames,
-                           progress=not args.quiet, ap_variants=_ap_variants(args.ap_variant))
+                           progress=not args.quiet, ap_variants=_ap_variants(args.ap_variant),
+                           fast=not args.reference_encoder)
     print(f"{cfg.name}: {args.checkpoint} (step {ckpt.get('step', '?')}, {ckpt.get('train_seconds', 0) / 60:.1f} training minutes)")
     print(format_metrics(metrics, cfg.classes))
     if args.out:
@@ -185,6 +186,9 @@ def add_commands(sub) -> None:
                     help="maptr: MapTR's headline AP (only pairs whose 2 m-radius buffers intersect are "
                          "scored; classes without GT count 0), the default; all-pairs: every pair scored, "
                          "classes without GT left out; both: the two from one forward pass")
+    ev.add_argument("--reference-encoder", action="store_true",
+                    help="encode with the reference forward instead of the inference path (same outputs to "
+                         "float rounding, about 1.8x slower)")
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(func=_cmd_eval)
 

@@ -8,6 +8,8 @@ Classes scored are the model's own (centerlines included for ``maptrv2-cl``); fo
 with centerlines the MapTR three-class mAP is reported too (``mAP_3class``). Several AP
 variants (``ap_variants``, MapTR's buffer-filtered headline first by default) come from one
 forward pass: the top-level keys are the first's, ``variants`` holds each one's.
+The encoder is the inference path (:class:`.fast.FastEncoder`: the same outputs to float
+rounding, about 1.8x faster), as the loop runs it; ``fast=False`` runs the reference forward.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from bevenv.types import VectorMap
 
 from .config import MapModelConfig
 from .data import MapFrames, collate
+from .fast import FastEncoder
 from .model import MapModel, postprocess
 from .temporal import align_memory
 
@@ -36,12 +39,13 @@ def gt_map(frame: dict, classes) -> VectorMap:
 @torch.no_grad()
 def evaluate_map(model: MapModel, cfg: MapModelConfig, frames: MapFrames, score_threshold: float = 0.0,
                  max_frames: int | None = None, batch_size: int = 8, progress: bool = True,
-                 ap_variants: tuple[str, ...] = AP_VARIANTS[:1]) -> dict:
+                 ap_variants: tuple[str, ...] = AP_VARIANTS[:1], fast: bool = True) -> dict:
     """Metrics dict: the accumulator's keys (``mAP``, ``AP_<class>``, ``AP_<class>@<t>``, ...) of
     ``ap_variants[0]``, ``ap_variant`` (its name), ``variants`` (variant -> its keys, when
     several), ``num_frames``, ``num_gt``, ``num_pred`` and ``ms_per_frame`` (model forward time)."""
     was_training = model.training
     model.eval()
+    encoder = FastEncoder(model) if fast else model
     classes = tuple(cfg.classes)
     acc = MapAPAccumulator(classes=classes, variants=ap_variants)
     acc3 = (MapAPAccumulator(classes=MAP_AP_CLASSES, variants=ap_variants)
@@ -69,7 +73,7 @@ def evaluate_map(model: MapModel, cfg: MapModelConfig, frames: MapFrames, score_
             if memory_episode != items[0]["episode"]:
                 memory_bev = None
             memory, valid = align_memory([memory_bev], [memory_pose], batch["ego_pose"], model.grid)
-        out = model.encode(batch["images"], batch["intrinsics"], batch["cam_to_ego"], memory, valid)
+        out = encoder.encode(batch["images"], batch["intrinsics"], batch["cam_to_ego"], memory, valid)
         dec = model.decode(out["bev"])[-1]
         model_seconds += time.perf_counter() - t0
         if cfg.temporal_model:
