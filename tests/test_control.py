@@ -256,7 +256,7 @@ def test_pdm_stops_for_a_forecast_car_and_needs_forecasts_to_see_it():
     planner = PDMPlanner()
     plan = planner.act(obs, _cv_forecast(obs))
     best = max(planner.proposals, key=lambda p: (p.score, p.speed_factor))
-    assert len(planner.proposals) == 15 and plan is best.trajectory
+    assert len(planner.proposals) == 16 and plan is best.trajectory  # 15 IDM proposals and the stop
     assert planner.last_plan.trajectory.shape == (30, 2) and planner.last_plan.action is plan
     assert best.scores["no_at_fault_collisions"] == 1.0 and best.lateral_offset == 0.0
     assert plan[-1, 3] < 5.0 and plan[-1, 1] < 30.0 - 5.0

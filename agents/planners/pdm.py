@@ -3,33 +3,41 @@ Learning-based Vehicle Motion Planning", CoRL 2023), on bevenv's forecasts.
 
 Every step, as PDM-Closed does:
 
-1. **Proposals**: the route's centerline (``obs["route"]``, the ego's lane) shifted by each
+1. **Forecasts**: every mode of every forecast agent with its probability, and every agent
+   the observation tracks but the forecast does not cover (outside the 60 m x 30 m
+   perception range, within the observation's 50 m) continued at constant velocity, PDM-Closed's
+   own forecast (:func:`forecast_modes`). Without a forecasting module (the ``none``
+   control) the planner sees no vehicle.
+2. **Proposals**: the route's centerline (``obs["route"]``, the ego's lane) shifted by each
    of ``lateral_offsets`` (-1, 0, +1 m), times an IDM speed profile towards each of
-   ``speed_factors`` (0.2 ... 1.0) of the speed limit, behind the vehicles the most likely
-   forecast mode puts on that path (15 proposals of 4 s).
-2. **Simulation**: each proposal is tracked by the same LQR tracker and bicycle model the env
+   ``speed_factors`` (0.2 ... 1.0) of the speed limit, behind the vehicles (and work-zone
+   closures) each agent's most likely future puts on that path, waiting before a junction as the
+   reference does, over 10 s of those futures; plus one proposal that brakes at 3 m/s^2 to
+   a standstill on the centerline, the fallback where every other one collides (16 of 4 s).
+3. **Simulation**: each proposal is tracked by the same LQR tracker and bicycle model the env
    executes trajectories with (:meth:`bevenv.control.LQRTracker.simulate_batch`) over the
    forecast horizon (3 s; PDM-Closed simulates its 4 s), from the ego's current state (its
    steering and acceleration estimated from its last two observed steps).
-3. **Scoring** against the forecast, with bevenv's nuPlan metric functions themselves over
-   the simulated 3 s: the multipliers ``no_at_fault_collisions`` (nuPlan's collision
-   classification) and drivable area (every box corner within the lane half width plus
-   0.3 m of one of the route's three lanes), and the weighted mean of ``progress`` (arc length
-   along the centerline over the best proposal's, weight 5), ``ttc_within_bound`` (nuPlan's
-   constant-velocity TTC, weight 5) and ``comfortable`` (nuPlan's comfort on the simulated
-   states, weight 2), PDM-Closed's weights. Multimodal forecasts are scored per joint mode
-   (every agent's m-th most likely mode; the ``max_modes`` most likely, weighted by their
-   mean probability) and the expected score is kept.
-4. The best proposal is executed (ties: the one whose expected first at-fault collision
+4. **Scoring** with bevenv's nuPlan metric functions themselves over the simulated 3 s, each
+   (agent, mode) future on its own: nuPlan's collision classification and TTC give, per
+   proposal and future, whether it collides at fault and whether its TTC falls below 0.95 s.
+   The multipliers are the probability of no at-fault collision (agents independent: the
+   product over agents of one minus the summed probability of their colliding modes) and
+   drivable area (every box corner within the lane half width plus 0.3 m of one of the
+   route's three lanes); the weighted mean is of ``progress`` (arc length along the
+   centerline over the best proposal's, weight 5), the probability that the TTC stays
+   within bound (the same product, weight 5) and ``comfortable`` (nuPlan's comfort on the
+   simulated states, weight 2), PDM-Closed's weights.
+5. The best proposal is executed (ties: the one whose expected first at-fault collision
    comes latest, then the faster one).
 
-Without a forecast (the ``none`` control) the planner knows of no other vehicle. Where it
-departs from PDM-Closed: bevenv's forecasts stop at the 30 m BEV range, so the IDM also
-follows a phantom vehicle at that range moving at half the speed limit (whatever lies
-beyond could be that slow; PDM-Closed sees every track nuPlan has); bevenv's route gives the ego's lane only, so the centerline is
-that lane's (no lane changes); drivable area is read from the route's lanes, not a map
-polygon; joint modes stand in for PDM's single constant-velocity forecast; the proposals
-are simulated for 3 s, not 4.
+Where it departs from PDM-Closed: the IDM also follows a phantom vehicle at the observation's
+50 m range moving at half the speed limit (whatever lies beyond could be that slow;
+PDM-Closed sees every track nuPlan has); bevenv's route gives the ego's lane only, so the
+centerline is that lane's (no lane changes); drivable area is read from the route's lanes,
+not a map polygon; forecast modes with probabilities stand in for PDM's single
+constant-velocity forecast; the proposals are simulated for 3 s, not 4 (the forecasts' horizon);
+the stopping proposal is bevenv's.
 """
 
 from __future__ import annotations
@@ -39,7 +47,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ...control import BicycleState, LQRTracker, steering_of_curvature, trajectory_to_ego, trajectory_to_world
+from ...control import TRAJECTORY_DT, BicycleState, LQRTracker, steering_of_curvature, trajectory_to_ego, trajectory_to_world
 from ...eval.metrics.closed_loop import (
     Collision,
     box_corners,
@@ -48,36 +56,37 @@ from ...eval.metrics.closed_loop import (
     drivable_area_compliance,
     is_at_fault,
     is_comfortable,
-    no_at_fault_collisions_score,
     overlaps,
     time_to_collision,
 )
+from ...eval.metrics.closed_loop.ttc import LEAST_MIN_TTC_S
 from ...planner import Planner, register_planner
 from ...types import FUTURE_STEPS, STEP_SECONDS, Forecast
 from .forecast_planner import Plan
 from .trajectory import (
     HORIZON_STEPS,
     LANE_HALF_WIDTH,
+    JUNCTION_HORIZON_STEPS,
     AgentFutures,
     IDMParams,
     Path,
     current_agents,
     idm_trajectories,
+    path_trajectory,
     route_path,
     speed_limit,
+    with_standing,
 )
-
-DEFAULT_AGENT_SIZE = (5.0, 2.0)
 
 
 @dataclass(frozen=True)
 class PDMConfig:
     lateral_offsets: tuple[float, ...] = (-1.0, 0.0, 1.0)  # m, left positive
     speed_factors: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)  # of the speed limit
-    max_modes: int = 3
-    # bevenv's forecasts cover the BEV range (30 m ahead); past it the planner assumes a
-    # vehicle at this share of the speed limit, as it cannot rule one out.
-    sensing_range_m: float = 30.0
+    stop_proposal: bool = True  # also a proposal that brakes to a standstill on the centerline
+    # The observation tracks vehicles within BevEnv's agent_radius (50 m); past it the planner
+    # assumes a vehicle at this share of the speed limit, as it cannot rule one out.
+    sensing_range_m: float = 50.0
     phantom_speed_factor: float = 0.5
     idm: IDMParams = field(default_factory=IDMParams)
     weights: tuple[tuple[str, float], ...] = (("progress", 5.0), ("ttc_within_bound", 5.0), ("comfortable", 2.0))
@@ -94,32 +103,70 @@ class Proposal:
 
 
 # ---------------------------------------------------------------------- forecasts
-def forecast_modes(observation: dict, forecast: Forecast, max_modes: int, steps: int = HORIZON_STEPS) -> tuple[list[AgentFutures], np.ndarray]:
-    """Joint modes (every agent's m-th most likely future, from now over ``steps``) and their weights."""
-    ids, xy, _, _, size = current_agents(observation)
-    size_of = {int(i): s for i, s in zip(ids, size)}
-    now_of = {int(i): p for i, p in zip(ids, xy)}
-    keep = [n for n, t in enumerate(forecast.track_ids) if int(t) in now_of and np.isfinite(forecast.trajectories[n]).all()]
-    if not keep:
-        return [], np.zeros(0)
-    traj = np.asarray(forecast.trajectories, np.float64)[keep]  # (N, K, F, 2)
-    prob = np.asarray(forecast.probabilities, np.float64)[keep]
-    order = np.argsort(-prob, axis=1, kind="stable")
-    traj = np.take_along_axis(traj, order[:, :, None, None], 1)
-    prob = np.take_along_axis(prob, order, 1)
-    track = np.asarray(forecast.track_ids)[keep]
-    now = np.array([now_of[int(t)] for t in track])
-    sizes = np.array([size_of.get(int(t), DEFAULT_AGENT_SIZE) for t in track], np.float64)
-    f = traj.shape[2]
-    # Past the forecast's end each mode goes on at its last velocity.
-    last_v = traj[:, :, -1] - (traj[:, :, -2] if f > 1 else now[:, None])
+@dataclass(frozen=True)
+class ModeFutures:
+    """Every agent's every future as one column: its forecast modes with their probabilities,
+    and, for an observed agent the forecast does not cover (outside the perception range),
+    its constant-velocity continuation with probability 1 (PDM-Closed's own forecast)."""
+
+    futures: AgentFutures  # (C, T + 1, 2) columns, from now
+    agent: np.ndarray  # (C,) int: which agent (0 ... A - 1) each column belongs to
+    probability: np.ndarray  # (C,) of the column's mode; each agent's sum to 1
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.agent.max()) + 1 if len(self.agent) else 0
+
+    def most_likely(self) -> AgentFutures:
+        """Each agent's most probable column (the first among equals)."""
+        order = np.lexsort((np.arange(len(self.agent)), -self.probability, self.agent))
+        first = order[np.r_[True, np.diff(self.agent[order]) != 0]] if len(order) else order
+        f = self.futures
+        return AgentFutures(f.xy[first], f.size[first], f.track_ids[first])
+
+    def first(self, steps: int) -> "ModeFutures":
+        return ModeFutures(self.futures.first(steps), self.agent, self.probability)
+
+
+NO_MODES = ModeFutures(AgentFutures(np.zeros((0, HORIZON_STEPS + 1, 2)), np.zeros((0, 2)), np.zeros(0, np.int64)),
+                       np.zeros(0, np.int64), np.zeros(0))
+
+
+def continue_at_last_velocity(xy: np.ndarray, now: np.ndarray, steps: int) -> np.ndarray:
+    """(..., steps + 1, 2): ``now`` then the (..., F, 2) future, continued past its end at its
+    last velocity (or cut) to ``steps`` steps."""
+    f = xy.shape[-2]
+    last_v = xy[..., -1, :] - (xy[..., -2, :] if f > 1 else now)
     extra = np.arange(1, max(steps - f, 0) + 1)
-    tail = traj[:, :, -1:, :] + extra[None, None, :, None] * last_v[:, :, None, :]
-    full = np.concatenate([np.repeat(now[:, None, None], traj.shape[1], 1), traj, tail], axis=2)[:, :, :steps + 1]
-    m = min(max_modes, traj.shape[1])
-    weights = prob[:, :m].mean(axis=0)
-    weights = weights / weights.sum() if weights.sum() > 0 else np.full(m, 1.0 / m)
-    return [AgentFutures(full[:, k], sizes, track) for k in range(m)], weights
+    tail = xy[..., -1:, :] + extra[:, None] * last_v[..., None, :]
+    return np.concatenate([np.broadcast_to(now[..., None, :], (*xy.shape[:-2], 1, 2)), xy, tail], axis=-2)[..., :steps + 1, :]
+
+
+def forecast_modes(observation: dict, forecast: Forecast | None, steps: int = HORIZON_STEPS) -> ModeFutures:
+    """All modes of every observed agent over ``steps`` steps from now (:class:`ModeFutures`);
+    none without a forecasting module (the ``none`` control sees no vehicle)."""
+    if forecast is None:
+        return NO_MODES
+    ids, xy, vel, _, size = current_agents(observation)
+    row_of = {int(t): n for n, t in enumerate(forecast.track_ids) if np.isfinite(forecast.trajectories[n]).all()}
+    columns, agent, prob, track, sizes = [], [], [], [], []
+    cv = np.arange(1, FUTURE_STEPS + 1)[:, None] * STEP_SECONDS
+    for a, (t, now, v, s) in enumerate(zip(ids, xy, vel, size)):
+        n = row_of.get(int(t))
+        if n is None:  # observed, not forecast: continued at constant velocity
+            modes, p = (now + cv * v)[None], np.ones(1)
+        else:
+            modes, p = np.asarray(forecast.trajectories[n], np.float64), np.asarray(forecast.probabilities[n], np.float64)
+            p = p / p.sum() if p.sum() > 0 else np.full(len(p), 1.0 / len(p))
+        columns.append(continue_at_last_velocity(modes, now, steps))
+        agent += [a] * len(p)
+        prob.append(p)
+        track += [int(t)] * len(p)
+        sizes += [s] * len(p)
+    if not columns:
+        return NO_MODES.first(steps)
+    futures = AgentFutures(np.concatenate(columns), np.asarray(sizes, np.float64).reshape(-1, 2), np.asarray(track))
+    return ModeFutures(futures, np.asarray(agent), np.concatenate(prob))
 
 
 # ---------------------------------------------------------------------- the ego now
@@ -163,56 +210,67 @@ def lane_distances(observation: dict, xy: np.ndarray) -> np.ndarray:
     return out
 
 
-def _at_fault_collisions(ego: np.ndarray, ego_size: np.ndarray, futures: AgentFutures, hit: np.ndarray,
-                         multi_lane: np.ndarray, off_road: np.ndarray) -> list[Collision]:
-    """nuPlan-classified first contacts of one simulated ego (T, 4) with one joint mode."""
+def first_contacts(ego: np.ndarray, ego_size: np.ndarray, futures: AgentFutures, hit: np.ndarray,
+                   multi_lane: np.ndarray, off_road: np.ndarray) -> list[Collision]:
+    """nuPlan-classified first contact of one simulated ego (T, 4) with each column it meets."""
     out = []
+    heading, speed = futures.heading, futures.speed
     for n in np.flatnonzero(hit.any(axis=0)):
         k = int(np.argmax(hit[:, n]))
-        kind = collision_type(ego[k, :2], ego[k, 2], ego[k, 3], ego_size, futures.xy[n, k], futures.heading[n, k],
-                              futures.speed[n, k], futures.size[n])
+        kind = collision_type(ego[k, :2], ego[k, 2], ego[k, 3], ego_size, futures.xy[n, k], heading[n, k],
+                              speed[n, k], futures.size[n])
         out.append(Collision(k, int(n), kind, is_at_fault(kind, bool(multi_lane[k]), bool(off_road[k]))))
     return out
 
 
-def collision_and_ttc_scores(sims: np.ndarray, ego_size: np.ndarray, modes: list[AgentFutures], multi_lane: np.ndarray,
-                             off_road: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(P, M) ``no_at_fault_collisions``, ``ttc_within_bound`` and the step of the first
-    at-fault collision (T without one) of P simulated egos (P, T, 4) against M joint modes;
-    every (proposal, mode, step) is one row of nuPlan's TTC."""
+def column_outcomes(sims: np.ndarray, ego_size: np.ndarray, futures: AgentFutures, multi_lane: np.ndarray,
+                    off_road: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(P, C) whether each of P simulated egos (P, T, 4) collides at fault with each future
+    column, whether its ``ttc_within_bound`` fails against that column alone, and the step of
+    that at-fault collision (T without one); nuPlan's classification and TTC, one column at a time."""
     p, t = sims.shape[:2]
-    m = len(modes)
-    n = len(modes[0].xy)
-    oxy = np.stack([f.xy[:, :t] for f in modes]).transpose(0, 2, 1, 3)  # (M, T, N, 2)
-    oh = np.stack([f.heading[:, :t] for f in modes]).transpose(0, 2, 1)
-    ov = np.stack([f.speed[:, :t] for f in modes]).transpose(0, 2, 1)
-    size = modes[0].size
-    ego = np.broadcast_to(sims[:, None], (p, m, t, 4)).reshape(p * m * t, 4)
-    o_xy = np.broadcast_to(oxy[None], (p, m, t, n, 2)).reshape(p * m * t, n, 2)
-    o_h = np.broadcast_to(oh[None], (p, m, t, n)).reshape(p * m * t, n)
-    o_v = np.broadcast_to(ov[None], (p, m, t, n)).reshape(p * m * t, n)
-    present = np.ones(o_h.shape, bool)
-    hit = overlaps(ego[:, :2], ego[:, 2], ego_size, o_xy, o_h, size, present).reshape(p, m, t, n)
-    collision = np.ones((p, m))
-    excluded = np.zeros((p, m, t, n), bool)
-    at_fault = np.zeros((p, m, t), bool)
-    for i, j in zip(*np.nonzero(hit.any(axis=(2, 3)))):
-        found = _at_fault_collisions(sims[i], ego_size, modes[j], hit[i, j], multi_lane[i], off_road[i])
-        collision[i, j] = no_at_fault_collisions_score(found)
-        for c in found:
-            excluded[i, j, c.step:, c.track] = True
-            at_fault[i, j, c.step] |= c.at_fault
-    scope = np.broadcast_to((multi_lane | off_road)[:, None], (p, m, t)).reshape(-1)
-    ttc = time_to_collision(ego[:, :2], ego[:, 2], ego[:, 3], ego_size, o_xy, o_h, o_v, size, present, scope,
-                            excluded.reshape(p * m * t, n), at_fault.reshape(-1)).reshape(p, m, t)
-    ttc_ok = (ttc.min(axis=2) >= 0.95).astype(np.float64)  # ttc_within_bound per (proposal, mode)
-    first = np.where(at_fault.any(axis=2), np.argmax(at_fault, axis=2), t).astype(np.float64)
-    return collision, ttc_ok, first
+    c = len(futures.xy)
+    oxy = futures.xy[:, :t].transpose(1, 0, 2)  # (T, C, 2)
+    oh, ov = futures.heading[:, :t].T, futures.speed[:, :t].T  # (T, C)
+    ego = sims.reshape(p * t, 4)
+    present = np.ones((p * t, c), bool)
+    hit = overlaps(ego[:, :2], ego[:, 2], ego_size, np.tile(oxy, (p, 1, 1)), np.tile(oh, (p, 1)), futures.size,
+                   present).reshape(p, t, c)
+    at_fault_at = np.full((p, c), t)
+    excluded = np.zeros((p, t, c), bool)
+    for i in np.flatnonzero(hit.any(axis=(1, 2))):
+        for contact in first_contacts(sims[i], ego_size, futures, hit[i], multi_lane[i], off_road[i]):
+            excluded[i, contact.step:, contact.track] = True
+            if contact.at_fault:
+                at_fault_at[i, contact.track] = contact.step
+    # TTC per (proposal, step, column): each row one ego state against one column.
+    rows = p * t * c
+    ego_rows = np.repeat(ego, c, axis=0)
+    starts = (np.arange(t)[None, :, None] == at_fault_at[:, None, :]).reshape(rows)
+    scope = np.repeat((multi_lane | off_road).reshape(p * t), c)
+    ttc = time_to_collision(ego_rows[:, :2], ego_rows[:, 2], ego_rows[:, 3], ego_size,
+                            np.tile(oxy.reshape(t * c, 1, 2), (p, 1, 1)), np.tile(oh.reshape(t * c, 1), (p, 1)),
+                            np.tile(ov.reshape(t * c, 1), (p, 1)), np.tile(futures.size, (p * t, 1)),
+                            np.ones((rows, 1), bool), scope, excluded.reshape(rows, 1), starts).reshape(p, t, c)
+    return at_fault_at < t, ttc.min(axis=1) < LEAST_MIN_TTC_S, at_fault_at.astype(np.float64)
 
 
-def score_proposals(observation: dict, simulated: np.ndarray, centerline: Path, modes: list[AgentFutures],
-                    weights: np.ndarray, config: PDMConfig) -> list[tuple[dict[str, float], float]]:
-    """Each simulated proposal's (P, T, 4) metric scores and its PDM score (expected over the joint modes)."""
+def per_agent_probability(event: np.ndarray, modes: ModeFutures) -> np.ndarray:
+    """(P, A) the probability of an event per agent: the summed probabilities of its columns
+    where ``event`` (P, C) holds."""
+    out = np.zeros((len(event), modes.num_agents))
+    np.add.at(out.T, modes.agent, (event * modes.probability).T)
+    return np.clip(out, 0.0, 1.0)
+
+
+def score_proposals(observation: dict, simulated: np.ndarray, centerline: Path, modes: ModeFutures,
+                    config: PDMConfig) -> list[tuple[dict[str, float], float]]:
+    """Each simulated proposal's (P, T, 4) metric scores and its PDM score.
+
+    Against every mode of every agent: ``no_at_fault_collisions`` is the probability that no
+    agent is hit at fault and ``ttc_within_bound`` that no agent brings the TTC under its
+    bound, the agents taken as independent (the product over agents of one minus the
+    summed probability of their modes that collide, or fail the TTC)."""
     ego_size = np.asarray(observation["agents"]["size"], np.float64)[0]
     s = centerline.project(simulated[..., :2])[0]
     progress = np.maximum(s[:, -1] - s[:, 0], 0.0)
@@ -223,20 +281,40 @@ def score_proposals(observation: dict, simulated: np.ndarray, centerline: Path, 
     off_road = (off > MAX_VIOLATION_M).any(axis=-1)
     comfortable = is_comfortable(simulated[..., 2], simulated[..., 3])
     horizon = FUTURE_STEPS + 1
-    if modes and len(modes[0].xy):
-        collision, ttc, first = collision_and_ttc_scores(simulated[:, :horizon], ego_size, modes, multi_lane[:, :horizon],
-                                                         off_road[:, :horizon])
-        collision, ttc, first = collision @ weights, ttc @ weights, first @ weights
-    else:
-        collision, ttc, first = np.ones(len(simulated)), np.ones(len(simulated)), np.full(len(simulated), float(horizon))
+    p = len(simulated)
+    collision, ttc, collision_free = np.ones(p), np.ones(p), np.full(p, FUTURE_STEPS * STEP_SECONDS)
+    if len(modes.agent):
+        hits, ttc_fails, first = column_outcomes(simulated[:, :horizon], ego_size, modes.futures.first(FUTURE_STEPS),
+                                                 multi_lane[:, :horizon], off_road[:, :horizon])
+        collision = np.prod(1.0 - per_agent_probability(hits, modes), axis=1)
+        ttc = np.prod(1.0 - per_agent_probability(ttc_fails, modes), axis=1)
+        expected_first = np.zeros((p, modes.num_agents))  # each agent's expected at-fault contact step
+        np.add.at(expected_first.T, modes.agent, (np.minimum(first, FUTURE_STEPS) * modes.probability).T)
+        collision_free = expected_first.min(axis=1) * STEP_SECONDS
     out = []
-    for i in range(len(simulated)):
+    for i in range(p):
         scores = {"no_at_fault_collisions": float(collision[i]), "drivable_area_compliance": drivable_area_compliance(off[i]),
                   "progress": float(progress[i] / max(progress.max(), 1e-6)), "ttc_within_bound": float(ttc[i]),
-                  "comfortable": float(comfortable[i]), "collision_free_s": float(first[i]) * STEP_SECONDS}
+                  "comfortable": float(comfortable[i]), "collision_free_s": float(collision_free[i])}
         weighted = sum(w * scores[k] for k, w in config.weights) / sum(w for _, w in config.weights)
         out.append((scores, scores["no_at_fault_collisions"] * scores["drivable_area_compliance"] * weighted))
     return out
+
+
+def stopping_trajectory(observation: dict, path: Path, decel: float) -> np.ndarray:
+    """The fallback proposal: brake at ``decel`` along ``path`` to a standstill and stay (ego-frame rows)."""
+    speed = float(np.linalg.norm(np.asarray(observation["agents"]["velocity"], np.float64)[0, -1]))
+    t = np.arange(1, HORIZON_STEPS + 1) * TRAJECTORY_DT
+    moving = np.minimum(t, speed / decel)
+    speeds = np.maximum(speed - decel * t, 0.0)
+    positions = float(path.project(np.zeros(2))[0]) + speed * moving - 0.5 * decel * moving**2
+    return path_trajectory(path, positions, speeds)
+
+
+def label(p: Proposal) -> str:
+    if p.speed_factor == 0.0:
+        return "stop"
+    return f"offset {p.lateral_offset:+.0f} m, {p.speed_factor:.0%} of the limit"
 
 
 def rank(p: Proposal) -> tuple:
@@ -262,23 +340,26 @@ class PDMPlanner(Planner):
     def act(self, observation: dict, forecast: Forecast | None) -> np.ndarray:
         """The best proposal's ego-frame trajectory (40 rows of x, y, heading, speed)."""
         c = self.config
-        modes, weights = forecast_modes(observation, forecast, c.max_modes) if forecast is not None else ([], np.zeros(0))
-        leaders = modes[0] if modes else AgentFutures(np.zeros((0, HORIZON_STEPS + 1, 2)), np.zeros((0, 2)), np.zeros(0, np.int64))
+        # Leaders and the junction check read each agent's most likely future over 10 s, as the
+        # reference reads its constant-velocity one (a junction is crossed from standstill).
+        modes = forecast_modes(observation, forecast, JUNCTION_HORIZON_STEPS)
+        leaders = with_standing(modes.most_likely(), observation.get("route", {}).get("closures"))
         centerline = route_path(observation)
         limit = speed_limit(observation)
         pose = np.asarray(observation["ego_pose"], np.float64)
         state = ego_state(observation)
         tracker = LQRTracker(float(np.asarray(observation["agents"]["size"], np.float64)[0, 0]))
+        phantom = (c.sensing_range_m, c.phantom_speed_factor * limit) if forecast is not None else None
         candidates = []
         for offset in c.lateral_offsets:
             path = centerline.offset(offset)
-            phantom = (c.sensing_range_m, c.phantom_speed_factor * limit) if forecast is not None else None
             trajs = idm_trajectories(observation, path, leaders, [limit * f for f in c.speed_factors], c.idm, phantom)
-            for factor, traj in zip(c.speed_factors, trajs):
-                candidates.append((offset, factor, traj))
+            candidates += [(offset, factor, traj) for factor, traj in zip(c.speed_factors, trajs)]
+        if c.stop_proposal:
+            candidates.append((0.0, 0.0, stopping_trajectory(observation, centerline, c.idm.max_decel)))
         world = np.stack([trajectory_to_world(traj, pose) for _, _, traj in candidates])
         simulated = np.stack([trajectory_to_ego(w, pose) for w in tracker.simulate_batch(state, world, FUTURE_STEPS)])
-        scored = score_proposals(observation, simulated, centerline, modes, weights, c)
+        scored = score_proposals(observation, simulated, centerline, modes, c)
         self.proposals = [Proposal(o, f, traj, sim, scores, total)
                           for (o, f, traj), sim, (scores, total) in zip(candidates, simulated, scored)]
         best = max(self.proposals, key=rank)
@@ -286,6 +367,6 @@ class PDMPlanner(Planner):
             candidates=np.stack([p.simulated[1:, :2] for p in self.proposals]),
             costs=-np.array([p.score for p in self.proposals]),
             terms={k: np.array([p.scores[k] for p in self.proposals]) for k in best.scores},
-            labels=[f"offset {p.lateral_offset:+.0f} m, {p.speed_factor:.0%} of the limit" for p in self.proposals],
+            labels=[label(p) for p in self.proposals],
             chosen=self.proposals.index(best), action=best.trajectory)
         return best.trajectory
