@@ -12,6 +12,7 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 
 from bevenv.agents.planners import PDMPlanner, ReferencePlanner, RouteProvider, straight_route
+from bevenv.agents.planners.pdm import forecast_modes, stopping_trajectory
 from bevenv.agents.planners.trajectory import IDMParams, Path, idm_profile
 from bevenv.control import (
     BicycleState,
@@ -200,12 +201,12 @@ def test_roundabout_route_stays_on_the_lanes_across_the_gaps():
 
 
 # ---------------------------------------------------------------------- planners
-def _observation(others: list[tuple[float, float, float]]) -> dict:
-    """The ego at 10 m/s heading forward (ego frame), others as (x, y, forward speed)."""
+def _observation(others: list[tuple[float, float, float]], ego_speed: float = 10.0) -> dict:
+    """The ego at ``ego_speed`` heading forward (ego frame), others as (x, y, forward speed)."""
     n, t = 1 + len(others), 20
     xy = np.zeros((n, t, 2))
     velocity = np.zeros((n, t, 2))
-    velocity[0, :, 1] = 10.0
+    velocity[0, :, 1] = ego_speed
     for i, (x, y, v) in enumerate(others, start=1):
         xy[i, :, 0], xy[i, :, 1] = x, y + v * 0.1 * (np.arange(t) - t + 1)
         velocity[i, :, 1] = v
@@ -266,3 +267,76 @@ def test_pdm_stops_for_a_forecast_car_and_needs_forecasts_to_see_it():
     blind = planner.act(obs, None)  # no forecasts: nothing to stop for, the fastest proposal wins
     assert max(planner.proposals, key=lambda p: p.score).speed_factor == 1.0
     assert blind[-1, 3] > 10.0
+
+
+def _modes_forecast(track_ids: list[int], modes: list[list[tuple[np.ndarray, float]]]) -> Forecast:
+    """A forecast from per-agent lists of (30 x 2 future, probability)."""
+    traj = np.stack([np.stack([m for m, _ in agent]) for agent in modes])
+    prob = np.array([[p for _, p in agent] for agent in modes])
+    return Forecast(np.asarray(track_ids), traj, prob)
+
+
+def _standing(x: float, y: float) -> np.ndarray:
+    return np.tile([x, y], (30, 1)).astype(np.float64)
+
+
+def test_pdm_modes_keep_every_mode_and_continue_unforecast_agents_at_constant_velocity():
+    obs = _observation([(4.0, 20.0, 8.0), (-4.0, 45.0, 5.0)])  # agent 2 is outside the forecast
+    forecast = _modes_forecast([1], [[(_standing(4.0, 20.0), 0.25), (_cv_forecast(obs).trajectories[0, 0], 0.75)]])
+    modes = forecast_modes(obs, forecast, steps=100)
+    assert modes.futures.xy.shape == (3, 101, 2)
+    assert list(modes.agent) == [0, 0, 1] and list(modes.probability) == [0.25, 0.75, 1.0]
+    assert list(modes.futures.track_ids) == [1, 1, 2]
+    # The forecast mode goes on at its last velocity (8 m/s) past its 3 s; agent 2 at its 5 m/s.
+    assert modes.futures.xy[1, 100] == pytest.approx([4.0, 20.0 + 8.0 * 10.0])
+    assert modes.futures.xy[2, 100] == pytest.approx([-4.0, 45.0 + 5.0 * 10.0])
+    likely = modes.most_likely()
+    assert list(likely.track_ids) == [1, 2] and likely.xy[0, 30] == pytest.approx([4.0, 44.0])
+    assert len(forecast_modes(obs, None).agent) == 0  # no forecasting module: no vehicle
+
+
+def test_pdm_brakes_for_an_observed_car_outside_the_forecast():
+    # A car standing 40 m ahead: outside the 30 m perception range, so no forecaster covers
+    # it, but the observation tracks it; PDM continues it at constant velocity (standing).
+    obs = _observation([(0.0, 40.0, 0.0)])
+    empty = Forecast(np.zeros(0, np.int64), np.zeros((0, 1, 30, 2)), np.zeros((0, 1)))
+    plan = PDMPlanner().act(obs, empty)
+    assert plan[-1, 3] < 5.0 and plan[-1, 1] < 40.0 - 5.0
+    assert PDMPlanner().act(obs, None)[-1, 3] > 10.0  # without a forecasting module it sees none
+
+
+def test_pdm_scores_a_colliding_mode_by_its_probability_agents_independent():
+    # Two cars in the next lanes; each may (probability 0.3) cut in and stand in the ego's
+    # lane 30 m ahead. The most likely modes (0.7) stay beside: the IDM proposals follow no
+    # one, so the fastest runs into both cut-in modes within 3 s: no at-fault collision with
+    # probability 0.7 * 0.7 (a joint-mode expectation would say 0.7).
+    obs = _observation([(4.0, 30.0, 0.0), (-4.0, 31.0, 0.0)])
+    forecast = _modes_forecast([1, 2], [[(_standing(4.0, 30.0), 0.7), (_standing(0.0, 30.0), 0.3)],
+                                        [(_standing(-4.0, 31.0), 0.7), (_standing(0.0, 31.0), 0.3)]])
+    planner = PDMPlanner()
+    planner.act(obs, forecast)
+    fastest = next(p for p in planner.proposals if p.lateral_offset == 0.0 and p.speed_factor == 1.0)
+    assert fastest.simulated[30, 1] + 2.5 > 30.0 - 2.5  # it does reach the cut-in car
+    assert fastest.scores["no_at_fault_collisions"] == pytest.approx(0.49)
+    assert fastest.scores["ttc_within_bound"] == pytest.approx(0.49)
+    one = _modes_forecast([1], [[(_standing(4.0, 30.0), 0.7), (_standing(0.0, 30.0), 0.3)]])
+    planner.act(_observation([(4.0, 30.0, 0.0)]), one)
+    fastest = next(p for p in planner.proposals if p.lateral_offset == 0.0 and p.speed_factor == 1.0)
+    assert fastest.scores["no_at_fault_collisions"] == pytest.approx(0.7)
+
+
+def test_pdm_stops_when_every_moving_proposal_collides():
+    # An oncoming car in the ego's lane (2 m/s), arriving within 3 s: every IDM proposal (at
+    # least 20 % of the 15 m/s limit) is still moving when it arrives, an at-fault front
+    # collision; the stopping proposal stands still by then (not the ego's fault) and is chosen.
+    obs = _observation([(0.0, 35.0, -10.0)], ego_speed=2.0)
+    planner = PDMPlanner()
+    plan = planner.act(obs, _cv_forecast(obs))
+    stop = planner.proposals[-1]
+    assert (stop.lateral_offset, stop.speed_factor) == (0.0, 0.0) and plan is stop.trajectory
+    assert stop.scores["no_at_fault_collisions"] == 1.0
+    assert all(p.scores["no_at_fault_collisions"] == 0.0 for p in planner.proposals[:-1])
+    # The stopping trajectory: 3 m/s^2 to a standstill, then standing.
+    stopping = stopping_trajectory(obs, Path.from_points(obs["route"]["paths"][1]), 3.0)
+    assert stopping[:, 3] == pytest.approx(np.maximum(2.0 - 3.0 * 0.1 * np.arange(1, 41), 0.0))
+    assert stopping[-1, 1] == pytest.approx(2.0**2 / (2 * 3.0)) and np.abs(stopping[:, 0]).max() < 1e-9
