@@ -1,10 +1,11 @@
-"""The closed-loop table of docs/closed_loop.md from a run folder's results.jsonl.
+"""The closed-loop table of docs/closed_loop.md from run folders' results.jsonl.
 
-    python examples/closed_loop_pairs.py runs/cl15_agents
+    python examples/closed_loop_pairs.py runs/cl50 runs/cl50_nr runs/cl50_learned
 
-Prints one markdown row per scenario x planner x predictor x agents (mean ± 95% Student-t
-interval over episodes) and the paired differences the docs state (per (scenario, seed),
-:func:`bevenv.eval.closed_loop.paired_difference`), per scenario and pooled.
+Prints one markdown row per scenario x planner x predictor x latency x agents (mean ± 95%
+Student-t interval over episodes) and the paired differences the docs state (per (scenario,
+seed), :func:`bevenv.eval.closed_loop.paired_difference`), per scenario and pooled: PDM with
+each other stack (a learned one, a latency) against PDM with lane following on the GT map.
 """
 
 from __future__ import annotations
@@ -25,6 +26,18 @@ COMPARISONS = (("pdm + lane_following - reference", PDM_LF, REFERENCE),
                ("pdm: lane_following - constant_velocity", PDM_LF, PDM_CV))
 
 
+def stack_name(predictor: str, latency: str) -> str:
+    return predictor if latency == "none" else f"{predictor} @ {latency}"
+
+
+def other_stacks(records: list[dict]) -> list[tuple[str, dict, dict]]:
+    """PDM with each (predictor, latency) beyond the GT-map ones, minus PDM + lane following."""
+    seen = dict.fromkeys((r["predictor"], r["latency"]) for r in records if r["planner"] == "pdm")
+    return [(f"pdm: {stack_name(p, lat)} - lane_following", {"planner": "pdm", "predictor": p, "latency": lat},
+             {**PDM_LF, "latency": "none"})
+            for p, lat in seen if (p, lat) not in (("lane_following", "none"), ("constant_velocity", "none"))]
+
+
 def cell(mean: float, ci: float) -> str:
     return f"{mean:.2f}" if ci != ci else f"{mean:.2f} ± {ci:.2f}"
 
@@ -32,7 +45,7 @@ def cell(mean: float, ci: float) -> str:
 def table(records: list[dict]) -> list[str]:
     rows: dict[tuple, dict] = {}
     for r in summarize_closed_loop(records):
-        rows.setdefault((r.scenario, r.planner, r.predictor, r.agents), {})[r.metric] = r
+        rows.setdefault((r.scenario, r.planner, stack_name(r.predictor, r.latency), r.agents), {})[r.metric] = r
     lines = ["| scenario | stack | agents | episodes | " + " | ".join(COLUMNS) + " |", "|" + "---|" * (len(COLUMNS) + 4)]
     for (scenario, planner, predictor, agents), by in rows.items():
         stack = planner if predictor == "-" else f"{planner} + {predictor}"
@@ -45,7 +58,7 @@ def differences(records: list[dict]) -> list[str]:
     scenarios = list(dict.fromkeys(r["scenario"] for r in records))
     modes = list(dict.fromkeys(r.get("agents", "reactive") for r in records))
     lines = ["| difference | agents | scenario | pairs | " + " | ".join(METRICS) + " |", "|" + "---|" * (len(METRICS) + 4)]
-    for name, a, b in COMPARISONS:
+    for name, a, b in (*COMPARISONS, *other_stacks(records)):
         for agents in modes:
             for scope in [*([s] for s in scenarios), scenarios]:
                 diffs = [paired_difference(records, m, {**a, "agents": agents}, {**b, "agents": agents}, scope) for m in METRICS]
@@ -63,16 +76,20 @@ def differences(records: list[dict]) -> list[str]:
     return lines
 
 
-def main(folder: str) -> None:
-    records, _ = read_records(Path(folder) / RESULTS_FILE)
-    steps = {r["max_steps"] for r in records}
-    if len(steps) != 1:
-        raise SystemExit(f"{folder} mixes episode lengths {sorted(steps)}")
-    records = load_closed_loop_records(Path(folder) / RESULTS_FILE, steps.pop(), records[0]["env_kwargs"],
-                                       records[0].get("sequential", False))
+def main(folders: list[str]) -> None:
+    records = []
+    for folder in folders:
+        found, _ = read_records(Path(folder) / RESULTS_FILE)
+        steps = {r["max_steps"] for r in found}
+        if len(steps) != 1:
+            raise SystemExit(f"{folder} mixes episode lengths {sorted(steps)}")
+        records += load_closed_loop_records(Path(folder) / RESULTS_FILE, steps.pop(), found[0]["env_kwargs"],
+                                            found[0].get("sequential", False))
+    if len({r["max_steps"] for r in records}) != 1:
+        raise SystemExit(f"{folders} hold different episode lengths")
     print("\n".join(table(records)), "\n")
     print("\n".join(differences(records)))
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    main(sys.argv[1:])
