@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, fields
@@ -273,6 +274,14 @@ def closed_loop_rollout(env: BevEnv, planner: Planner, module: ForecastingModule
     return tracer, book
 
 
+def trace_file_name(task: ClosedLoopTask) -> str:
+    """The episode's trace file: its fields joined by ``_``, every run of characters other than
+    letters, digits, ``.``, ``_`` and ``-`` replaced by ``-`` (a predictor spec may name a checkpoint
+    path, whose ``/`` made the name a missing folder and lost the episode)."""
+    fields_ = (task.scenario, task.seed, task.planner, task.predictor, task.latency, task.agents)
+    return "_".join(re.sub(r"[^A-Za-z0-9._-]+", "-", str(f)) for f in fields_) + ".npz"
+
+
 def make_env(task: ClosedLoopTask, planner: Planner, render_mode: str | None = None) -> BevEnv:
     kwargs = dict(task.env_kwargs)
     kwargs["ego"] = "autopilot" if planner.autopilot else "agent"
@@ -302,7 +311,7 @@ def run_closed_loop_episode(task: ClosedLoopTask, predictors: Mapping[str, Predi
     ids = tracer.track_ids()
     if task.traces_dir:
         Path(task.traces_dir).mkdir(parents=True, exist_ok=True)
-        trace.save(Path(task.traces_dir) / f"{task.scenario}_{task.seed}_{task.planner}_{task.predictor}_{task.latency}_{task.agents}.npz")
+        trace.save(Path(task.traces_dir) / trace_file_name(task))
     metrics = {k: _json_value(float(v)) for k, v in metrics.items()}
     metrics["forecast_age_steps"] = _json_value(book["forecast_age_steps"])
     metrics["forecast_ms"] = _json_value(book["forecast_ms_mean"])

@@ -180,3 +180,10 @@ def test_a_junction_is_where_lanes_of_two_roads_overlap_not_a_joint_of_consecuti
     assert roads_under(lanes, joint) == {("b", "c")}
     assert roads_under(lanes, np.array([15.0, 1.0])) == {("b", "c"), ("x", "y")}  # the crossing: a junction
     assert roads_under(lanes, np.array([5.0, 2.5])) == set()  # beside the road
+
+
+def test_trace_file_names_keep_their_fields_and_flatten_a_checkpoint_path():
+    task = closed_loop.ClosedLoopTask("Roundabout", 0, 2000000, "pdm", "lane_following", "none", 100)
+    assert closed_loop.trace_file_name(task) == "Roundabout_2000000_pdm_lane_following_none_reactive.npz"
+    learned = closed_loop.ClosedLoopTask("TownTest", 0, 2000001, "pdm", "hivt:checkpoints/hivt-unc.pt", "300ms", 100)
+    assert closed_loop.trace_file_name(learned) == "TownTest_2000001_pdm_hivt-checkpoints-hivt-unc.pt_300ms_reactive.npz"
