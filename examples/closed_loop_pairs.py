@@ -13,7 +13,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from bevenv.eval.closed_loop import load_closed_loop_records, paired_difference, summarize_closed_loop
+from bevenv.eval.closed_loop import episode_key, load_closed_loop_records, paired_difference, summarize_closed_loop
 from bevenv.eval.runner import RESULTS_FILE, read_records
 
 COLUMNS = ("score", "collision", "at_fault_collision", "progress", "ttc_within_bound", "comfortable",
@@ -77,14 +77,23 @@ def differences(records: list[dict]) -> list[str]:
 
 
 def main(folders: list[str]) -> None:
-    records = []
+    """Records of every folder; an episode found in several (a split run's shared references) counts once,
+    and only where every copy has the same metrics."""
+    records, seen = [], {}
     for folder in folders:
         found, _ = read_records(Path(folder) / RESULTS_FILE)
         steps = {r["max_steps"] for r in found}
         if len(steps) != 1:
             raise SystemExit(f"{folder} mixes episode lengths {sorted(steps)}")
-        records += load_closed_loop_records(Path(folder) / RESULTS_FILE, steps.pop(), found[0]["env_kwargs"],
-                                            found[0].get("sequential", False))
+        for r in load_closed_loop_records(Path(folder) / RESULTS_FILE, steps.pop(), found[0]["env_kwargs"],
+                                          found[0].get("sequential", False)):
+            key = episode_key(r)
+            if key in seen:
+                if seen[key]["metrics"] != r["metrics"] or seen[key].get("producer") != r.get("producer"):
+                    raise SystemExit(f"{folder} and an earlier folder disagree on episode {key}")
+                continue
+            seen[key] = r
+            records.append(r)
     if len({r["max_steps"] for r in records}) != 1:
         raise SystemExit(f"{folders} hold different episode lengths")
     print("\n".join(table(records)), "\n")
