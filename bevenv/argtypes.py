@@ -26,6 +26,17 @@ def seed_list(text: str) -> list[int]:
     return [seed(item) for item in comma_list(text)]
 
 
+def positive_int(text: str) -> int:
+    """A count: a positive integer."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
 def count_list(text: str) -> list[int]:
     """Comma-separated positive integers (worker counts, say)."""
     try:

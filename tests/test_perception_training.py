@@ -12,6 +12,7 @@ from bevenv.agents.perception.checkpoint import export_weights, load_checkpoint,
 from bevenv.agents.perception.cli import add_commands
 from bevenv.agents.perception.data import MapFrames, collate
 from bevenv.agents.perception.evaluate import evaluate_map
+from bevenv.agents.perception.fast import FastEncoder
 from bevenv.agents.perception.losses import SetCriterion
 from bevenv.agents.perception.model import MapModel
 from bevenv.agents.perception.runtime import MapPerception
@@ -113,6 +114,26 @@ def test_eval_map_inference_path_scores_as_the_reference_forward(dataset, name):
     keys = [k for k in reference if k.startswith(("AP_", "mAP"))]
     assert keys and {k: fast[k] for k in keys} == pytest.approx({k: reference[k] for k in keys}, abs=1e-6)
     assert fast["num_pred"] == reference["num_pred"] and sum(reference["num_pred"].values()) > 0
+
+
+@pytest.mark.parametrize("horizon, expected", [(None, "011"), (2, "010"), (1, "000")])
+def test_eval_map_memory_horizon_drops_the_memory_every_n_frames(dataset, monkeypatch, horizon, expected):
+    cfg = tiny("streammapnet")
+    frames = MapFrames(dataset)
+    model = MapModel(cfg)
+    had_memory = []
+    encode = FastEncoder.encode
+
+    def recording(self, images, intrinsics, cam_to_ego, memory=None, memory_valid=None, timings=None):
+        had_memory.append(memory is not None and bool(memory_valid.any()))
+        return encode(self, images, intrinsics, cam_to_ego, memory, memory_valid, timings)
+
+    monkeypatch.setattr(FastEncoder, "encode", recording)
+    evaluate_map(model, cfg, frames, progress=False, memory_horizon=horizon)
+    assert len(had_memory) == len(frames) == 3  # one episode of three frames
+    assert "".join(str(int(m)) for m in had_memory) == expected
+    with pytest.raises(ValueError, match="memory_horizon"):
+        evaluate_map(model, cfg, frames, progress=False, memory_horizon=0)
 
 
 def test_eval_map_reports_both_ap_variants_from_one_pass(dataset):

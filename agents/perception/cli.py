@@ -12,7 +12,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from bevenv.argtypes import comma_list
+from bevenv.argtypes import comma_list, positive_int
 from bevenv.argtypes import seed as seed_arg
 from bevenv.atomic import check_writable, write_json_atomic
 from bevenv.eval.backend import add_backend_arguments
@@ -85,7 +85,7 @@ def _cmd_eval(args) -> int:
     frames = MapFrames(args.data, progress=not args.quiet)
     metrics = evaluate_map(model, cfg, frames, score_threshold=args.score_threshold, max_frames=args.max_frames,
                            progress=not args.quiet, ap_variants=_ap_variants(args.ap_variant),
-                           fast=not args.reference_encoder)
+                           fast=not args.reference_encoder, memory_horizon=args.memory_horizon)
     print(f"{cfg.name}: {args.checkpoint} (step {ckpt.get('step', '?')}, {ckpt.get('train_seconds', 0) / 60:.1f} training minutes)")
     print(format_metrics(metrics, cfg.classes))
     if args.out:
@@ -186,6 +186,9 @@ def add_commands(sub) -> None:
                     help="maptr: MapTR's headline AP (only pairs whose 2 m-radius buffers intersect are "
                          "scored; classes without GT count 0), the default; all-pairs: every pair scored, "
                          "classes without GT left out; both: the two from one forward pass")
+    ev.add_argument("--memory-horizon", type=positive_int, default=None, metavar="N",
+                    help="temporal models: drop the memory every N frames of an episode (1: every frame alone); "
+                         "default: carried through whole episodes, as the loop runs them")
     ev.add_argument("--reference-encoder", action="store_true",
                     help="encode with the reference forward instead of the inference path (same outputs to "
                          "float rounding, about 1.8x slower)")

@@ -10,6 +10,8 @@ variants (``ap_variants``, MapTR's buffer-filtered headline first by default) co
 forward pass: the top-level keys are the first's, ``variants`` holds each one's.
 The encoder is the inference path (:class:`.fast.FastEncoder`: the same outputs to float
 rounding, about 1.8x faster), as the loop runs it; ``fast=False`` runs the reference forward.
+``memory_horizon=N`` drops a temporal model's memory every N frames of an episode (1: every
+frame encoded alone), which separates what the memory contributes from what the frames hold.
 """
 
 from __future__ import annotations
@@ -39,10 +41,13 @@ def gt_map(frame: dict, classes) -> VectorMap:
 @torch.no_grad()
 def evaluate_map(model: MapModel, cfg: MapModelConfig, frames: MapFrames, score_threshold: float = 0.0,
                  max_frames: int | None = None, batch_size: int = 8, progress: bool = True,
-                 ap_variants: tuple[str, ...] = AP_VARIANTS[:1], fast: bool = True) -> dict:
+                 ap_variants: tuple[str, ...] = AP_VARIANTS[:1], fast: bool = True,
+                 memory_horizon: int | None = None) -> dict:
     """Metrics dict: the accumulator's keys (``mAP``, ``AP_<class>``, ``AP_<class>@<t>``, ...) of
     ``ap_variants[0]``, ``ap_variant`` (its name), ``variants`` (variant -> its keys, when
     several), ``num_frames``, ``num_gt``, ``num_pred`` and ``ms_per_frame`` (model forward time)."""
+    if memory_horizon is not None and memory_horizon < 1:
+        raise ValueError(f"memory_horizon must be a whole number of frames >= 1 (1: no memory), got {memory_horizon}")
     was_training = model.training
     model.eval()
     encoder = FastEncoder(model) if fast else model
@@ -61,7 +66,7 @@ def evaluate_map(model: MapModel, cfg: MapModelConfig, frames: MapFrames, score_
             order = order[:: max(1, len(order) // max_frames)][:max_frames]
     step = 1 if cfg.temporal_model else batch_size
     model_seconds = 0.0
-    memory_bev, memory_pose, memory_episode = None, None, None
+    memory_bev, memory_pose, memory_episode, memory_age = None, None, None, 0
     bar = tqdm(total=len(order), desc="eval-map", unit="frame", disable=not progress)
     for start in range(0, len(order), step):
         idx = order[start : start + step]
@@ -70,14 +75,15 @@ def evaluate_map(model: MapModel, cfg: MapModelConfig, frames: MapFrames, score_
         t0 = time.perf_counter()
         memory = valid = None
         if cfg.temporal_model:
-            if memory_episode != items[0]["episode"]:
-                memory_bev = None
+            if memory_episode != items[0]["episode"] or memory_age == memory_horizon:
+                memory_bev, memory_age = None, 0
             memory, valid = align_memory([memory_bev], [memory_pose], batch["ego_pose"], model.grid)
         out = encoder.encode(batch["images"], batch["intrinsics"], batch["cam_to_ego"], memory, valid)
         dec = model.decode(out["bev"])[-1]
         model_seconds += time.perf_counter() - t0
         if cfg.temporal_model:
             memory_bev, memory_pose, memory_episode = out["bev"][0], batch["ego_pose"][0], items[0]["episode"]
+            memory_age += 1
         preds = postprocess(dec, cfg, score_threshold)
         for pred, item in zip(preds, items):
             acc.add(pred, gt_map(item, classes))
