@@ -26,7 +26,7 @@ TEST_SEED := 2000000  # episode seeds of the test split (bevenv.dataset.SPLIT_SE
 run: setup
 	$(BEVENV) eval --scenarios Roundabout,Intersection,TownTest --predictors $(STACK),constant_velocity \
 		--perception $(PERCEPTION) --seed $(TEST_SEED) --episodes 2 --steps 120 --workers 2 --overwrite --out runs/main
-	$(BEVENV) eval --closed-loop --scenarios Roundabout,Intersection --predictors $(STACK),constant_velocity \
+	$(BEVENV) eval --closed-loop --scenarios Roundabout,Intersection --planners reference,pdm --predictors $(STACK),constant_velocity \
 		--perception $(PERCEPTION) --seed $(TEST_SEED) --latency none,300 --episodes 2 --steps 100 --workers 2 --overwrite --out runs/main/closed_loop
 
 # The tests run with the Ray extra too, so the Ray backend's tests run rather than skip
