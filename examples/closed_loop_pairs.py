@@ -79,7 +79,7 @@ def differences(records: list[dict]) -> list[str]:
 def main(folders: list[str]) -> None:
     """Records of every folder; an episode found in several (a split run's shared references) counts once,
     and only where every copy has the same metrics."""
-    records, seen = [], {}
+    seen: dict = {}
     for folder in folders:
         found, _ = read_records(Path(folder) / RESULTS_FILE)
         steps = {r["max_steps"] for r in found}
@@ -93,7 +93,7 @@ def main(folders: list[str]) -> None:
                     raise SystemExit(f"{folder} and an earlier folder disagree on episode {key}")
                 continue
             seen[key] = r
-            records.append(r)
+    records = list(seen.values())
     if len({r["max_steps"] for r in records}) != 1:
         raise SystemExit(f"{folders} hold different episode lengths")
     print("\n".join(table(records)), "\n")

@@ -255,12 +255,17 @@ def column_outcomes(sims: np.ndarray, ego_size: np.ndarray, futures: AgentFuture
     return at_fault_at < t, ttc.min(axis=1) < LEAST_MIN_TTC_S, at_fault_at.astype(np.float64)
 
 
+def per_agent_expectation(values: np.ndarray, modes: ModeFutures) -> np.ndarray:
+    """(P, A) each agent's expectation of per-column ``values`` (P, C) over its modes."""
+    out = np.zeros((len(values), modes.num_agents))
+    np.add.at(out.T, modes.agent, (values * modes.probability).T)
+    return out
+
+
 def per_agent_probability(event: np.ndarray, modes: ModeFutures) -> np.ndarray:
     """(P, A) the probability of an event per agent: the summed probabilities of its columns
     where ``event`` (P, C) holds."""
-    out = np.zeros((len(event), modes.num_agents))
-    np.add.at(out.T, modes.agent, (event * modes.probability).T)
-    return np.clip(out, 0.0, 1.0)
+    return np.clip(per_agent_expectation(event, modes), 0.0, 1.0)
 
 
 def score_proposals(observation: dict, simulated: np.ndarray, centerline: Path, modes: ModeFutures,
@@ -288,9 +293,8 @@ def score_proposals(observation: dict, simulated: np.ndarray, centerline: Path, 
                                                  multi_lane[:, :horizon], off_road[:, :horizon])
         collision = np.prod(1.0 - per_agent_probability(hits, modes), axis=1)
         ttc = np.prod(1.0 - per_agent_probability(ttc_fails, modes), axis=1)
-        expected_first = np.zeros((p, modes.num_agents))  # each agent's expected at-fault contact step
-        np.add.at(expected_first.T, modes.agent, (np.minimum(first, FUTURE_STEPS) * modes.probability).T)
-        collision_free = expected_first.min(axis=1) * STEP_SECONDS
+        # each agent's expected at-fault contact step; the earliest agent's bounds the proposal
+        collision_free = per_agent_expectation(np.minimum(first, FUTURE_STEPS), modes).min(axis=1) * STEP_SECONDS
     out = []
     for i in range(p):
         scores = {"no_at_fault_collisions": float(collision[i]), "drivable_area_compliance": drivable_area_compliance(off[i]),
