@@ -303,3 +303,17 @@ def test_bench_stack_times_densetnts_both_paths_and_its_direct_path_still_decode
     assert "maptr" in format_stack_bench([row]) and " densetnt " in format_stack_bench([row])
     with pytest.raises(ValueError, match="must be one of"):
         run_stack_bench(str(root / "maptr-tiny.pt"), str(root), predictor="tnt")
+
+
+def test_candidate_attention_equals_the_masked_attention_it_fuses():
+    from bevenv.agents.predictors.densetnt.decoder import candidate_attention
+    from bevenv.agents.predictors.hivt.embedding import MaskedAttention
+
+    torch.manual_seed(0)
+    attn = MaskedAttention(16, 2)
+    query, nodes = torch.randn(3, 50, 16), torch.randn(3, 7, 16)
+    valid = torch.rand(3, 7) > 0.4
+    valid[:, 0] = True
+    assert torch.allclose(candidate_attention(attn, query, nodes, valid), attn(query, nodes, valid), atol=1e-6)
+    valid[1] = False  # a view with nothing to attend to gets what MaskedAttention gives it
+    assert torch.allclose(candidate_attention(attn, query, nodes, valid), attn(query, nodes, valid), atol=1e-6)

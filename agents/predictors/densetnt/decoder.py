@@ -18,9 +18,25 @@ from __future__ import annotations
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from ..hivt.embedding import FeatureEmbedding, MaskedAttention
 from .config import DenseTntConfig
+
+
+def candidate_attention(attn: MaskedAttention, query: torch.Tensor, nodes: torch.Tensor, node_valid: torch.Tensor) -> torch.Tensor:
+    """``attn(query, nodes, node_valid)`` (no dropout) through PyTorch's fused
+    ``scaled_dot_product_attention``: the same weights and outputs to float rounding, without
+    materialising the (V, heads, C, S) scores and masks of thousands of candidates. A view with no valid node attends to nothing, as in ``attn``."""
+    v, c, _ = query.shape
+    h, d = attn.heads, attn.head_dim
+    some = node_valid.any(-1)
+    q = attn.q(query).view(v, c, h, d).transpose(1, 2)
+    k, val = attn.kv(nodes).view(v, -1, 2, h, d).unbind(2)  # the halves chunk(2, -1) gives
+    mask = (node_valid | ~some[:, None])[:, None, None, :]  # an all-masked row would be NaN: zeroed below
+    out = F.scaled_dot_product_attention(q, k.transpose(1, 2), val.transpose(1, 2), attn_mask=mask)
+    out = out.transpose(1, 2).reshape(v, c, h * d) * some[:, None, None]
+    return attn.out(out)
 
 
 def _head(dim: int, out: int) -> nn.Sequential:
@@ -42,7 +58,7 @@ class GoalScorer(nn.Module):
         """(V, C, 2), (V, 2), (V, D), (V, S, D), (V, S) -> logits (V, C), offsets (V, C, 2)."""
         where = torch.cat([candidates, candidates - kinematic[:, None]], -1) if self.kinematic else candidates
         query = self.position(where) + target[:, None]
-        h = self.norm(query + self.attn(query, nodes, node_valid))
+        h = self.norm(query + candidate_attention(self.attn, query, nodes, node_valid))
         out = self.out(h)
         return out[..., 0], out[..., 1:]
 
