@@ -318,11 +318,8 @@ class BevEnv(gym.Env):
             _hand_ego_to_autopilot(self._sim)
         elif self.config.action == "trajectory":
             self._driver = hand_ego_to_tracker(self._sim)
-        if self.config.agents == "non_reactive":
-            if seed is None:
-                raise ValueError("agents='non_reactive' replays the logged rollout of the episode's seed: call reset(seed=<int>)")
-            log = logged_rollout(self.scenario, seed, options, log_env_kwargs(self.config))
-            self._replay = Replay(log, self._sim.road, self._sim.vehicle)
+        if self.config.agents == "non_reactive" and seed is None:
+            raise ValueError("agents='non_reactive' replays the logged rollout of the episode's seed: call reset(seed=<int>)")
         self._step = 0
         self._tracks.reset(self._sim.vehicle)
         # Driver styles come from the episode's seed, so they repeat in every process.
@@ -330,6 +327,11 @@ class BevEnv(gym.Env):
         self._signals.reset(self._episode_seed)
         self._types.reset(self._episode_seed)
         self._place_work_zones()
+        if self.config.agents == "non_reactive":
+            # After the work zones: the log starts from the road they leave (vehicles in a
+            # closed stretch taken away), so the two roads hold the same vehicles in one order.
+            log = logged_rollout(self.scenario, seed, options, log_env_kwargs(self.config))
+            self._replay = Replay(log, self._sim.road, self._sim.vehicle)
         self._history.reset()
         timings = {"sim": (time.perf_counter() - start) * 1e3}
         obs, info = self._observe(timings)

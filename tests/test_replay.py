@@ -75,12 +75,18 @@ def test_replayed_agents_follow_the_log_whatever_the_ego_does():
     assert np.linalg.norm(np.asarray(states[-1]["xy"])[0] - log.ego[30][:2]) > 2.0
 
 
-def test_the_reference_among_replayed_agents_reproduces_the_log_exactly():
-    steps = 40
-    reactive = BevEnv("Intersection", action="trajectory")
-    logged = rollout(reactive, 1, steps, reference_driver(reactive))
-    env = BevEnv("Intersection", action="trajectory", agents="non_reactive")
-    replayed = rollout(env, 1, steps, reference_driver(env))
+@pytest.mark.parametrize("scenario, seed, steps", [
+    ("Intersection", 1, 40),
+    # work zones that take vehicles off the road at reset (the replay once started before them
+    # and refused this seed: "the logged rollout does not start from this episode's traffic")
+    ("TownTest", 2000002, 10),
+])
+def test_the_reference_among_replayed_agents_reproduces_the_log_exactly(scenario, seed, steps):
+    reactive = BevEnv(scenario, action="trajectory")
+    logged = rollout(reactive, seed, steps, reference_driver(reactive))
+    env = BevEnv(scenario, action="trajectory", agents="non_reactive")
+    replayed = rollout(env, seed, steps, reference_driver(env))
+    assert scenario != "TownTest" or env.work_zones, "no work zone: the Town case covers nothing"
     for k, (a, b) in enumerate(zip(logged, replayed)):
         assert a.keys() == b.keys()
         for key in a:
