@@ -11,7 +11,9 @@ from highway_env.road.lane import StraightLane
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 
+from bevenv import polyline
 from bevenv.agents.planners import PDMPlanner, ReferencePlanner, RouteProvider, straight_route
+from bevenv.agents.planners.drivable import RoadOutline
 from bevenv.agents.planners.pdm import forecast_modes, stopping_trajectory
 from bevenv.agents.planners.trajectory import IDMParams, Path, idm_profile
 from bevenv.control import (
@@ -26,7 +28,7 @@ from bevenv.control import (
     trajectory_to_world,
 )
 from bevenv.env import BevEnv
-from bevenv.types import Forecast
+from bevenv.types import MAP_POINTS, Forecast, MapClass
 
 L = 5.0
 
@@ -340,3 +342,68 @@ def test_pdm_stops_when_every_moving_proposal_collides():
     stopping = stopping_trajectory(obs, Path.from_points(obs["route"]["paths"][1]), 3.0)
     assert stopping[:, 3] == pytest.approx(np.maximum(2.0 - 3.0 * 0.1 * np.arange(1, 41), 0.0))
     assert stopping[-1, 1] == pytest.approx(2.0**2 / (2 * 3.0)) and np.abs(stopping[:, 0]).max() < 1e-9
+
+
+# ---------------------------------------------------------------------- PDM's drivable area
+def _map(boundaries: list[np.ndarray], others: list[np.ndarray] = ()) -> dict:
+    """An ``obs["map"]`` of BOUNDARY polylines (and CENTERLINE ones, which only widen its range)."""
+    elements = [*boundaries, *others]
+    classes = [int(MapClass.BOUNDARY)] * len(boundaries) + [int(MapClass.CENTERLINE)] * len(others)
+    return {"points": np.stack([polyline.resample(e, MAP_POINTS) for e in elements]).astype(np.float32),
+            "classes": np.array(classes), "instance_ids": np.arange(len(elements)), "mask": np.ones(len(elements), bool)}
+
+
+def test_road_outline_measures_points_off_the_road_and_knows_its_range():
+    # Two roads (ego frame), x -2 .. 3 and x 5 .. 9, y -30 .. 30, a 2 m verge between them:
+    # four edges, the map's outline.
+    edges = [np.array([[x, -30.0], [x, 30.0]]) for x in (-2.0, 3.0, 5.0, 9.0)]
+    outline = RoadOutline.from_observation({"map": _map(edges, [np.array([[-15.0, 0.0], [15.0, 0.0]])])})
+    points = np.array([[1.0, 5.0], [2.9, -20.0], [3.5, 5.0], [4.5, 5.0], [7.0, 5.0], [-4.0, 0.0], [-20.0, 0.0], [0.0, 31.0]])
+    off, known = outline.off_road(points, np.array([0.0, 0.0]))
+    assert list(known) == [True] * 6 + [False, False]  # the map spans x -15 .. 15, y -30 .. 30
+    # The side is the parity of the edges crossed from the anchor: the verge is off (its
+    # distance from the nearer edge), the second road, two edges away, is road again.
+    assert off == pytest.approx([0.0, 0.0, 0.5, 0.5, 0.0, 2.0, 0.0, 0.0])
+    assert RoadOutline.from_observation({}) is None  # no map: no outline
+
+
+def _curve_observation(radius: float, half_width: float, outer_half_width: float, yaw_sign: float = 1.0) -> dict:
+    """The ego at 6 m/s in a steady left curve of ``radius`` (its lane's centreline, the
+    route), the map's road surface from ``half_width`` inside the centreline to
+    ``outer_half_width`` outside it (the lane, or the lane and the opposite one), as BOUNDARY polylines."""
+    def arc(offset: float, theta: np.ndarray) -> np.ndarray:  # ego frame: x right, y forward; the centre at (-radius, 0)
+        return np.stack([-radius + (radius + offset) * np.cos(theta), (radius + offset) * np.sin(theta)], -1)
+
+    paths = np.zeros((3, 128, 2), np.float32)
+    paths[1] = arc(0.0, (np.arange(128) * 1.0 - 4.0) / radius)
+    edge = np.linspace(-0.5, 1.2, 80)
+    obs = _observation([], ego_speed=6.0)
+    # the heading history of a 6 m/s turn at this radius: the tracker starts with its steering
+    obs["agents"]["heading"][0] = math.pi / 2 + yaw_sign * 6.0 / radius * 0.1 * (np.arange(20) - 19)
+    obs["route"] = {**obs["route"], "paths": paths, "valid": np.array([False, True, False]), "speed_limit": 6.0}
+    obs["map"] = _map([arc(-half_width, edge), arc(outer_half_width, edge)])
+    return obs
+
+
+def test_pdm_keeps_its_box_on_the_maps_road_in_a_curve():
+    # A 3.2 m lane (Town's are 3.1-3.9 m) curving left at 20 m. The inside (+1 m) proposal
+    # covers more of the centreline (more progress), but its 2 m-wide box reaches past the
+    # lane's inner edge (0.4 m once it holds the offset): on the map's surface it fails PDM's
+    # drivable check and loses.
+    obs = _curve_observation(20.0, 1.6, 1.6)
+    planner = PDMPlanner()
+    planner.act(obs, None)
+    chosen = planner.proposals[planner.last_plan.chosen]
+    inside = [p for p in planner.proposals if p.lateral_offset == 1.0]
+    assert chosen.lateral_offset == 0.0 and chosen.scores["drivable_area_compliance"] == 1.0
+    assert chosen.scores["off_road_m"] == 0.0
+    assert all(p.scores["drivable_area_compliance"] == 0.0 and p.scores["off_road_m"] > 0.0 for p in inside)
+    assert max(p.scores["progress"] for p in inside) == 1.0  # it would have been the most progress
+    # Without the map PDM reads the road from the route's lane at 4 m wide: the inside
+    # proposal passes and wins (the TownTest failures).
+    planner.act({k: v for k, v in obs.items() if k != "map"}, None)
+    assert planner.proposals[planner.last_plan.chosen].lateral_offset == 1.0
+    # With the opposite lane beside it on the map, the outside (-1 m) offset is road.
+    planner.act(_curve_observation(20.0, 1.6, 1.6 + 3.2), None)
+    outside = [p for p in planner.proposals if p.lateral_offset == -1.0 and p.speed_factor > 0]
+    assert all(p.scores["drivable_area_compliance"] == 1.0 for p in outside)

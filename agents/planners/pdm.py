@@ -23,19 +23,22 @@ Every step, as PDM-Closed does:
    proposal and future, whether it collides at fault and whether its TTC falls below 0.95 s.
    The multipliers are the probability of no at-fault collision (agents independent: the
    product over agents of one minus the summed probability of their colliding modes) and
-   drivable area (every box corner within the lane half width plus 0.3 m of one of the
-   route's three lanes); the weighted mean is of ``progress`` (arc length along the
-   centerline over the best proposal's, weight 5), the probability that the TTC stays
-   within bound (the same product, weight 5) and ``comfortable`` (nuPlan's comfort on the
-   simulated states, weight 2), PDM-Closed's weights.
+   drivable area (every box corner on the map's road surface, read from the outline that
+   ``obs["map"]``'s boundaries draw within the perception range, with no tolerance, as
+   PDM-Closed's scorer; beyond that range, within the lane half width plus nuPlan's 0.3 m
+   of one of the route's three lanes: :func:`corners_off_road`); the weighted mean is of
+   ``progress`` (arc length along the centerline over the best proposal's, weight 5),
+   the probability that the TTC stays within bound (the same product, weight 5) and
+   ``comfortable`` (nuPlan's comfort on the simulated states, weight 2), PDM-Closed's weights.
 5. The best proposal is executed (ties: the one whose expected first at-fault collision
-   comes latest, then the faster one).
+   comes latest, then the one less off the road, then the faster one).
 
 Where it departs from PDM-Closed: the IDM also follows a phantom vehicle at the observation's
 50 m range moving at half the speed limit (whatever lies beyond could be that slow;
 PDM-Closed sees every track nuPlan has); bevenv's route gives the ego's lane only, so the
-centerline is that lane's (no lane changes); drivable area is read from the route's lanes,
-not a map polygon; forecast modes with probabilities stand in for PDM's single
+centerline is that lane's (no lane changes); the drivable area is the vector map's outline
+of the road (20 vertices an element) within the perception range, the route's lanes at 4 m
+beyond it, not the map's polygons; forecast modes with probabilities stand in for PDM's single
 constant-velocity forecast; the proposals are simulated for 3 s, not 4 (the forecasts' horizon);
 the stopping proposal is bevenv's.
 """
@@ -62,6 +65,7 @@ from ...eval.metrics.closed_loop import (
 from ...eval.metrics.closed_loop.ttc import LEAST_MIN_TTC_S
 from ...planner import Planner, register_planner
 from ...types import FUTURE_STEPS, STEP_SECONDS, Forecast
+from .drivable import RoadOutline
 from .forecast_planner import Plan
 from .trajectory import (
     HORIZON_STEPS,
@@ -210,6 +214,25 @@ def lane_distances(observation: dict, xy: np.ndarray) -> np.ndarray:
     return out
 
 
+def corners_off_road(observation: dict, corners: np.ndarray, anchors: np.ndarray,
+                     distances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each box corner's (..., 4) distance (m) off the road, and how far it lies beyond what
+    PDM's own drivable check allows (0: allowed); ``anchors`` (...) are the boxes' feet on the
+    route's centerline, ``distances`` the corners' :func:`lane_distances`.
+
+    Where the observation's map covers a corner, the road is the map's surface
+    (:class:`RoadOutline`: what the metric measures) and nothing beyond it is allowed, as
+    PDM-Closed's scorer counts any corner outside the drivable polygons (nuPlan's metric
+    tolerates 0.3 m; the planner keeps that as its margin). Beyond the map's range (or without
+    a map) the road is the route's lanes at LANE_HALF_WIDTH, with nuPlan's 0.3 m allowed."""
+    lanes = np.maximum(distances.min(axis=0) - LANE_HALF_WIDTH, 0.0)
+    outline = RoadOutline.from_observation(observation)
+    if outline is None:
+        return lanes, np.maximum(lanes - MAX_VIOLATION_M, 0.0)
+    mapped, known = outline.off_road(corners, np.broadcast_to(anchors[..., None, :], corners.shape))
+    return np.where(known, mapped, lanes), np.where(known, mapped, np.maximum(lanes - MAX_VIOLATION_M, 0.0))
+
+
 def first_contacts(ego: np.ndarray, ego_size: np.ndarray, futures: AgentFutures, hit: np.ndarray,
                    multi_lane: np.ndarray, off_road: np.ndarray) -> list[Collision]:
     """nuPlan-classified first contact of one simulated ego (T, 4) with each column it meets."""
@@ -281,8 +304,8 @@ def score_proposals(observation: dict, simulated: np.ndarray, centerline: Path, 
     progress = np.maximum(s[:, -1] - s[:, 0], 0.0)
     corners = box_corners(simulated[..., :2], simulated[..., 2], ego_size[0], ego_size[1])  # (P, T, 4, 2)
     distances = lane_distances(observation, corners)
-    off = np.maximum(distances.min(axis=0) - LANE_HALF_WIDTH, 0.0)
     multi_lane = (distances[1] > LANE_HALF_WIDTH).any(axis=-1)  # the box straddles its lane's edge
+    off, excess = corners_off_road(observation, corners, centerline.sample(s)[0], distances)
     off_road = (off > MAX_VIOLATION_M).any(axis=-1)
     comfortable = is_comfortable(simulated[..., 2], simulated[..., 3])
     horizon = FUTURE_STEPS + 1
@@ -297,9 +320,11 @@ def score_proposals(observation: dict, simulated: np.ndarray, centerline: Path, 
         collision_free = per_agent_expectation(np.minimum(first, FUTURE_STEPS), modes).min(axis=1) * STEP_SECONDS
     out = []
     for i in range(p):
-        scores = {"no_at_fault_collisions": float(collision[i]), "drivable_area_compliance": drivable_area_compliance(off[i]),
+        scores = {"no_at_fault_collisions": float(collision[i]),
+                  "drivable_area_compliance": drivable_area_compliance(excess[i], threshold=0.0),
                   "progress": float(progress[i] / max(progress.max(), 1e-6)), "ttc_within_bound": float(ttc[i]),
-                  "comfortable": float(comfortable[i]), "collision_free_s": float(collision_free[i])}
+                  "comfortable": float(comfortable[i]), "collision_free_s": float(collision_free[i]),
+                  "off_road_m": float(excess[i].max())}
         weighted = sum(w * scores[k] for k, w in config.weights) / sum(w for _, w in config.weights)
         out.append((scores, scores["no_at_fault_collisions"] * scores["drivable_area_compliance"] * weighted))
     return out
@@ -323,8 +348,9 @@ def label(p: Proposal) -> str:
 
 def rank(p: Proposal) -> tuple:
     """Best score; among equals (every proposal colliding, say) the one that collides latest,
-    then the faster and the more central."""
-    return round(p.score, 9), round(p.scores["collision_free_s"], 6), p.speed_factor, -abs(p.lateral_offset)
+    then the one less off the road, then the faster and the more central."""
+    return (round(p.score, 9), round(p.scores["collision_free_s"], 6), -round(p.scores["off_road_m"], 2), p.speed_factor,
+            -abs(p.lateral_offset))
 
 
 @register_planner("pdm")
