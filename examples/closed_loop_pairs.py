@@ -1,24 +1,28 @@
 """The closed-loop table of docs/closed_loop.md from run folders' results.jsonl.
 
     python examples/closed_loop_pairs.py runs/cl50 runs/cl50_nr runs/cl50_learned
+    python examples/closed_loop_pairs.py runs/cl_new --before runs/cl50,runs/cl50b   # new code - old code
 
 Prints one markdown row per scenario x planner x predictor x latency x agents (mean ± 95%
 Student-t interval over episodes) and the paired differences the docs state (per (scenario,
 seed), :func:`bevenv.eval.closed_loop.paired_difference`), per scenario and pooled: PDM with
 each other stack (a learned one, a latency) against PDM with lane following on the GT map.
+With ``--before``, the same stacks of two versions of the code instead: after - before, paired.
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
 from pathlib import Path
 
+from bevenv.argtypes import comma_list
 from bevenv.eval.closed_loop import episode_key, load_closed_loop_records, paired_difference, summarize_closed_loop
 from bevenv.eval.runner import RESULTS_FILE, read_records
 
 COLUMNS = ("score", "collision", "at_fault_collision", "progress", "ttc_within_bound", "comfortable",
            "drivable_area_compliance", "speed_limit_compliance")
 METRICS = ("score", "at_fault_collision", "collision", "progress", "ttc_within_bound")
+BEFORE_AFTER_METRICS = ("score", "drivable_area_compliance", "progress", "at_fault_collision", "ttc_within_bound")
 REFERENCE = {"planner": "reference"}
 PDM_LF = {"planner": "pdm", "predictor": "lane_following"}
 PDM_CV = {"planner": "pdm", "predictor": "constant_velocity"}
@@ -76,7 +80,7 @@ def differences(records: list[dict]) -> list[str]:
     return lines
 
 
-def main(folders: list[str]) -> None:
+def read_folders(folders: list[str]) -> list[dict]:
     """Records of every folder; an episode found in several (a split run's shared references) counts once,
     and only where every copy has the same metrics."""
     seen: dict = {}
@@ -96,9 +100,46 @@ def main(folders: list[str]) -> None:
     records = list(seen.values())
     if len({r["max_steps"] for r in records}) != 1:
         raise SystemExit(f"{folders} hold different episode lengths")
+    return records
+
+
+def before_after(before: list[dict], after: list[dict]) -> list[str]:
+    """``after - before`` for every stack both runs hold (two versions of the code), paired by
+    (scenario, seed), per scenario and pooled; ``drivable fails`` counts the paired episodes
+    that fail drivable-area compliance, before -> after."""
+    stack = lambda r: (r["planner"], r["predictor"], r["latency"], r.get("agents", "reactive"))
+    episodes = lambda recs, s: {(r["scenario"], r["seed"]): r for r in recs if stack(r) == s}
+    tagged = [{**r, "code": "before"} for r in before] + [{**r, "code": "after"} for r in after]
+    lines = ["| stack | agents | scenario | pairs | drivable fails | " + " | ".join(BEFORE_AFTER_METRICS) + " |",
+             "|" + "---|" * (len(BEFORE_AFTER_METRICS) + 5)]
+    for s in dict.fromkeys(map(stack, after)):
+        old, new = episodes(before, s), episodes(after, s)
+        scenarios = list(dict.fromkeys(k[0] for k in new if k in old))
+        select = dict(zip(("planner", "predictor", "latency", "agents"), s))
+        for scope in [*([x] for x in scenarios), *([scenarios] if len(scenarios) > 1 else [])]:
+            paired = [k for k in new if k in old and k[0] in scope]
+            fails = [sum(side[k]["metrics"]["drivable_area_compliance"] < 1 for k in paired) for side in (old, new)]
+            diffs = [paired_difference(tagged, m, {**select, "code": "after"}, {**select, "code": "before"}, scope)
+                     for m in BEFORE_AFTER_METRICS]
+            name = s[0] if s[1] == "-" else f"{s[0]} + {stack_name(s[1], s[2])}"
+            lines.append(f"| {name} | {s[3]} | {scope[0] if len(scope) == 1 else 'pooled'} | {len(paired)} | "
+                         f"{fails[0]} -> {fails[1]} | " + " | ".join(f"{d.mean:+.3f} ± {d.ci95:.3f}" for d in diffs) + " |")
+    return lines
+
+
+def main(folders: list[str], before: list[str] | None = None) -> None:
+    records = read_folders(folders)
+    if before:
+        print("\n".join(before_after(read_folders(before), records)))
+        return
     print("\n".join(table(records)), "\n")
     print("\n".join(differences(records)))
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("folders", nargs="+", help="run folders (results.jsonl)")
+    parser.add_argument("--before", type=comma_list, default=None,
+                        help="run folders of an earlier version of the code (comma-separated): print after - before")
+    args = parser.parse_args()
+    main(args.folders, args.before)

@@ -187,3 +187,24 @@ def test_trace_file_names_keep_their_fields_and_flatten_a_checkpoint_path():
     assert closed_loop.trace_file_name(task) == "Roundabout_2000000_pdm_lane_following_none_reactive.npz"
     learned = closed_loop.ClosedLoopTask("TownTest", 0, 2000001, "pdm", "hivt:checkpoints/hivt-unc.pt", "300ms", 100)
     assert closed_loop.trace_file_name(learned) == "TownTest_2000001_pdm_hivt-checkpoints-hivt-unc.pt_300ms_reactive.npz"
+
+
+def test_closed_loop_pairs_before_after_pairs_two_versions_by_seed():
+    import runpy
+    from pathlib import Path
+
+    pairs = runpy.run_path(str(Path(__file__).resolve().parents[1] / "examples" / "closed_loop_pairs.py"))
+
+    def record(seed: int, score: float, drivable: float) -> dict:
+        metrics = {"score": score, "drivable_area_compliance": drivable, "progress": 0.9, "at_fault_collision": 0.0,
+                   "ttc_within_bound": 1.0}
+        return {"scenario": "TownTest", "seed": seed, "planner": "pdm", "predictor": "lane_following", "latency": "none",
+                "agents": "reactive", "metrics": metrics}
+
+    before = [record(1, 0.0, 0.0), record(2, 0.9, 1.0), record(3, 0.0, 0.0)]
+    after = [record(1, 0.9, 1.0), record(2, 0.9, 1.0)]  # seed 3 not run again: not paired
+    header, _, row = pairs["before_after"](before, after)
+    assert header.split(" | ")[4:6] == ["drivable fails", "score"]
+    cells = row.strip("| ").split(" | ")
+    assert cells[:5] == ["pdm + lane_following", "reactive", "TownTest", "2", "1 -> 0"]
+    assert cells[5] == "+0.450 ± 5.718"  # (0.9 + 0.0) / 2, the t interval of two pairs
