@@ -190,6 +190,18 @@ def test_cache_features_stores_bev_and_decoded_map_per_sample_and_resumes(pred_d
         cache_features(root, features, FeatureSpec(str(root / "maptr-tiny.pt"), sample_stride=3), progress=False)
 
 
+def test_features_through_onnx_runtime_equal_the_torch_ones(pred_data, tmp_path):
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    root, features, _ = pred_data
+    ort = cache_features(root, tmp_path / "ort", FeatureSpec(str(root / "maptr-tiny.pt")), progress=False, runtime="onnxruntime")
+    for shard in features.glob("*.npz"):
+        with np.load(shard) as a, np.load(ort / shard.name) as b:
+            assert a.files == b.files
+            for key in a.files:
+                np.testing.assert_allclose(b[key].astype(np.float64), a[key].astype(np.float64), rtol=2e-3, atol=2e-3, err_msg=key)
+
+
 def test_a_bad_feature_shard_is_named_and_written_again(pred_data, tmp_path):
     root, features, _ = pred_data
     copy = shutil.copytree(features, tmp_path / "features")

@@ -9,6 +9,7 @@ import torch
 from bevenv.agents.perception.backbone import images_to_tensor
 from bevenv.agents.perception.bevformer import OUTSIDE, chunk_size, pillar_projections, sampling_plan
 from bevenv.agents.perception.checkpoint import model_from_checkpoint
+from bevenv.agents.perception import onnx_runtime
 from bevenv.agents.perception.fast import FastEncoder, fold_batchnorm
 from bevenv.agents.perception.model import MapModel
 from bevenv.camera import CameraRig
@@ -17,6 +18,7 @@ from perception_tiny import tiny
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 NAMES = ("maptr", "maptrv2", "maptrv2-cl", "streammapnet")
+RUNTIMES = ("torch", pytest.param("onnxruntime", marks=pytest.mark.skipif(not onnx_runtime.available(), reason=onnx_runtime.INSTALL_HINT)))
 
 
 def _inputs(cfg, batch: int, seed: int = 0):
@@ -29,21 +31,35 @@ def _inputs(cfg, batch: int, seed: int = 0):
     return images, intr, c2e
 
 
+@pytest.mark.parametrize("runtime", RUNTIMES)
 @pytest.mark.parametrize("name", NAMES)
-def test_fast_encoder_reproduces_the_reference_forward(name):
-    """Batch 2, one item with memory and one without: BEV (and LSS depth) to float rounding."""
+def test_fast_encoder_reproduces_the_reference_forward(name, runtime):
+    """Batch 2, one item with memory and one without, then batch 1 as a first frame (no
+    memory at all): BEV (and LSS depth) to float rounding."""
     model, cfg, _ = model_from_checkpoint(CHECKPOINTS / f"{name}.pt")
+    encoder = FastEncoder(model, runtime=runtime)
     images, intr, c2e = _inputs(cfg, 2)
     memory = torch.randn(2, cfg.channels, cfg.bev_h, cfg.bev_w, generator=torch.Generator().manual_seed(1))
-    valid = torch.tensor([True, False])
-    with torch.no_grad():
-        ref = model.encode(images, intr, c2e, memory, valid)
-    out = FastEncoder(model).encode(images, intr, c2e, memory, valid)
-    assert set(out) == set(ref)
-    for key in ref:
-        scale = ref[key].abs().max().item()
-        assert scale > 0.1  # a real output, not zeros on both sides
-        torch.testing.assert_close(out[key], ref[key], rtol=1e-4, atol=1e-4 * scale)
+    for args in ((images, intr, c2e, memory, torch.tensor([True, False])), (images[:1], intr[:1], c2e[:1])):
+        with torch.no_grad():
+            ref = model.encode(*args)
+        out = encoder.encode(*args)
+        assert set(out) == set(ref)
+        for key in ref:
+            scale = ref[key].abs().max().item()
+            assert scale > 0.1  # a real output, not zeros on both sides
+            torch.testing.assert_close(out[key], ref[key], rtol=1e-4, atol=1e-4 * scale)
+
+
+def test_fast_encoder_names_the_runtimes_and_precisions_it_accepts(monkeypatch):
+    model = MapModel(tiny("maptr")).eval()
+    with pytest.raises(ValueError, match="runtime must be one of"):
+        FastEncoder(model, runtime="tensorrt")
+    with pytest.raises(ValueError, match="float32 only"):
+        FastEncoder(model, "bfloat16", runtime="onnxruntime")
+    monkeypatch.setattr(onnx_runtime, "available", lambda: False)
+    with pytest.raises(ImportError, match=r"pip install 'bevenv\[onnx\]'"):
+        FastEncoder(model, runtime="onnxruntime")
 
 
 def test_fast_encoder_per_item_rigs_and_first_frame():

@@ -217,15 +217,22 @@ def test_cli_registers_the_commands():
 def test_bench_reports_every_stage():
     from bevenv.agents.perception.bench import bench_model, format_bench
 
+    from bevenv.agents.perception.onnx_runtime import available
+
     row = bench_model(MapModel(tiny("maptr")), warmup=1, iters=2)
-    assert all(row[f"{p}_{s}_ms"] > 0 for p in ("reference", "fast", "fast-bf16") for s in ("backbone", "pv2bev", "decoder", "total"))
+    paths = ("reference", "fast", "fast-bf16") + (("fast-ort",) if available() else ())
+    assert tuple(row["paths"]) == paths
+    assert all(row[f"{p}_{s}_ms"] > 0 for p in paths for s in ("backbone", "pv2bev", "decoder", "total"))
     assert row["fast_encode_speedup"] > 0 and row["reference_rel_error"] == 0.0 and row["fast_rel_error"] < 1e-4
-    assert "maptr" in format_bench([row]) and "ratio" in format_bench([row])
+    assert not available() or row["fast-ort_rel_error"] < 1e-4  # ONNX Runtime: float tolerance
+    text = format_bench([row])
+    assert "maptr" in text and "ratio fp32" in text and ("ratio ort" in text) == available()
 
 
 def test_bench_ablation_times_every_step():
-    from bevenv.agents.perception.bench import ABLATION, bench_ablation, format_ablation
+    from bevenv.agents.perception.bench import ABLATION, ablation_steps, bench_ablation, format_ablation
 
     row = bench_ablation(MapModel(tiny("streammapnet")), warmup=1, iters=2)
-    assert set(row["encode_ms"]) == set(ABLATION) and all(v > 0 for v in row["encode_ms"].values())
+    assert list(row["encode_ms"]) == list(ablation_steps()) and set(ABLATION) <= set(row["encode_ms"])
+    assert "bf16 backbone" in row["encode_ms"] and all(v > 0 for v in row["encode_ms"].values())
     assert "step" in format_ablation([row])

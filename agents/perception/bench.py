@@ -8,8 +8,10 @@ weights alternate frame by frame on the same inputs: the reference forward
 (``MapModel.encode``) and the inference path (:class:`.fast.FastEncoder`), each with its
 own memory. Reported: medians in milliseconds per stage and of the total for both, their
 ratio, the largest BEV difference from the reference (relative to its scale), and the
-parameter count. A third encoder, ``FastEncoder(precision="bfloat16")``, is timed too. Timings of the project's own 2-core CPU share it with
-other processes: only ratios of one run mean much.
+parameter count. Two more encoders are timed beside them: ``FastEncoder(precision="bfloat16")``
+and, where onnx and onnxruntime are installed, ``FastEncoder(runtime="onnxruntime")``.
+Timings of the project's own 2-core CPU share it with other processes: only ratios of one
+run mean much.
 """
 
 from __future__ import annotations
@@ -27,30 +29,42 @@ from .checkpoint import model_from_checkpoint
 from .config import get_config
 from .fast import FastEncoder
 from .model import MapModel, _Timer
+from .onnx_runtime import available as onnx_available
 from .temporal import align_memory
 
 STAGES = ("backbone", "pv2bev", "decoder")
-PATHS = ("reference", "fast", "fast-bf16")
+PATH_LABELS = {"fast": "fp32", "fast-bf16": "bf16", "fast-ort": "ort"}  # each fast path's ratio row
+
+
+def bench_paths() -> tuple[str, ...]:
+    return ("reference", "fast", "fast-bf16") + (("fast-ort",) if onnx_available() else ())
+
+
+def _encoders(model: MapModel, paths: tuple[str, ...]) -> dict:
+    make = {"reference": lambda: model, "fast": lambda: FastEncoder(model), "fast-bf16": lambda: FastEncoder(model, "bfloat16"),
+            "fast-ort": lambda: FastEncoder(model, runtime="onnxruntime")}
+    return {p: make[p]() for p in paths}
 
 
 @torch.no_grad()
 def bench_model(model: MapModel, warmup: int = 5, iters: int = 20, seed: int = 0) -> dict:
     cfg = model.cfg
     model.eval()
-    encoders = {"reference": model, "fast": FastEncoder(model), "fast-bf16": FastEncoder(model, "bfloat16")}
+    paths = bench_paths()
+    encoders = _encoders(model, paths)
     rig = CameraRig().with_size(cfg.image_size)
     rng = np.random.default_rng(seed)
     images = images_to_tensor(rng.integers(0, 256, (1, cfg.num_cameras, cfg.image_size[1], cfg.image_size[0], 3), dtype=np.uint8))
     intr = torch.as_tensor(rig.intrinsics()[: cfg.num_cameras][None])
     c2e = torch.as_tensor(rig.cam_to_ego()[: cfg.num_cameras][None])
-    times = {p: {s: [] for s in STAGES + ("total",)} for p in PATHS}
-    memory_bev = {p: None for p in PATHS}
+    times = {p: {s: [] for s in STAGES + ("total",)} for p in paths}
+    memory_bev = {p: None for p in paths}
     memory_pose = None
-    error = {p: 0.0 for p in PATHS}  # largest |BEV - reference BEV| / max |reference BEV| over the frames
+    error = {p: 0.0 for p in paths}  # largest |BEV - reference BEV| / max |reference BEV| over the frames
     for i in range(warmup + iters):
         pose = np.array([0.0, -1.0 * i, -np.pi / 2])  # driving 1 m per frame
         bevs = {}
-        for path in (PATHS if i % 2 == 0 else PATHS[::-1]):
+        for path in (paths if i % 2 == 0 else paths[::-1]):
             t0 = time.perf_counter()
             timings: dict[str, float] = {}
             memory = valid = None
@@ -68,13 +82,13 @@ def bench_model(model: MapModel, warmup: int = 5, iters: int = 20, seed: int = 0
                 times[path]["total"].append(total)
         memory_pose = pose
         scale = bevs["reference"].abs().max().item()
-        for p in PATHS:
+        for p in paths:
             error[p] = max(error[p], (bevs[p] - bevs["reference"]).abs().max().item() / scale)
-    row = {f"{p}_{s}_ms": statistics.median(v) for p in PATHS for s, v in times[p].items()}
-    row.update({f"{p}_rel_error": error[p] for p in PATHS})
-    row.update(config=cfg.name, params=model.num_parameters(), bev=f"{cfg.bev_h}x{cfg.bev_w}x{cfg.channels}",
+    row = {f"{p}_{s}_ms": statistics.median(v) for p in paths for s, v in times[p].items()}
+    row.update({f"{p}_rel_error": error[p] for p in paths})
+    row.update(paths=list(paths), config=cfg.name, params=model.num_parameters(), bev=f"{cfg.bev_h}x{cfg.bev_w}x{cfg.channels}",
                image=f"{cfg.image_size[0]}x{cfg.image_size[1]}", iters=iters, threads=torch.get_num_threads())
-    for p in PATHS[1:]:
+    for p in paths[1:]:
         row[f"{p}_encode_speedup"] = _encode_ms(row, "reference") / _encode_ms(row, p)
     return row
 
@@ -104,15 +118,17 @@ def format_bench(rows: list[dict]) -> str:
             f" {'decoder':>9s} {'total':>9s}  ms (median, batch 1)")
     lines = [head, "-" * len(head)]
     for r in rows:
-        for p in PATHS:
-            lead = f"{r['config']:14s} {r['bev']:>12s} {r['image']:>9s} {r['params'] / 1e6:7.2f}M" if p == PATHS[0] else " " * 46
+        paths = r["paths"]
+        for p in paths:
+            lead = f"{r['config']:14s} {r['bev']:>12s} {r['image']:>9s} {r['params'] / 1e6:7.2f}M" if p == paths[0] else " " * 46
             lines.append(f"{lead} {p:>10s} | " + " ".join(f"{r[f'{p}_{s}_ms']:9.1f}" for s in STAGES + ("total",)))
-        for p in PATHS[1:]:
+        for p in paths[1:]:
             ratios = " ".join(f"{r[f'reference_{s}_ms'] / r[f'{p}_{s}_ms']:8.2f}x" for s in STAGES + ("total",))
-            lines.append(f"{'':46s} {'ratio ' + ('fp32' if p == 'fast' else 'bf16'):>10s} | {ratios}   encode {r[f'{p}_encode_speedup']:.2f}x,"
+            lines.append(f"{'':46s} {'ratio ' + PATH_LABELS[p]:>10s} | {ratios}   encode {r[f'{p}_encode_speedup']:.2f}x,"
                          f" BEV error {r[f'{p}_rel_error']:.1e} of its scale")
     lines.append(f"threads {rows[0]['threads'] if rows else '-'}; reference = MapModel.encode, fast = FastEncoder (float32;"
-                 " bf16: its backbone in bfloat16), the three alternating frame by frame on the same inputs")
+                 " bf16: its backbone in bfloat16; ort: its backbone and BEV neck in ONNX Runtime), all alternating frame"
+                 " by frame on the same inputs")
     return "\n".join(lines)
 
 
@@ -137,25 +153,32 @@ class _InferenceMode:
         return self.model.encode(*args, **kwargs)
 
 
-ABLATION = ("reference", "+inference_mode", "+folded BN, channels-last", "+sparse SCA, short softmax", "bf16 backbone")
+ABLATION = ("reference", "+inference_mode", "+folded BN, channels-last", "+sparse SCA, short softmax")
+ALTERNATIVES = {"ONNX Runtime convs": "fast-ort", "bf16 backbone": "fast-bf16"}  # each beside the last step
+
+
+def ablation_steps() -> tuple[str, ...]:
+    return ABLATION + tuple(n for n, p in ALTERNATIVES.items() if p in bench_paths())
 
 
 @torch.no_grad()
 def bench_ablation(model: MapModel, warmup: int = 5, iters: int = 20, seed: int = 0) -> dict:
-    """Encode ms (median, batch 1) of each cumulative step of the fast path, all alternating
-    frame by frame on the same inputs (no temporal memory: every frame a first frame)."""
+    """Encode ms (median, batch 1) of each cumulative step of the fast path and of the
+    alternatives to its last step, all alternating frame by frame on the same inputs (no
+    temporal memory: every frame a first frame)."""
     cfg = model.cfg
     model.eval()
-    steps = dict(zip(ABLATION, (model, _InferenceMode(model), _FoldedBackboneOnly(model), FastEncoder(model),
-                                FastEncoder(model, "bfloat16"))))
+    names = ablation_steps()
+    others = _encoders(model, tuple(ALTERNATIVES[n] for n in names[len(ABLATION):]))
+    steps = dict(zip(names, (model, _InferenceMode(model), _FoldedBackboneOnly(model), FastEncoder(model), *others.values())))
     rig = CameraRig().with_size(cfg.image_size)
     rng = np.random.default_rng(seed)
     images = images_to_tensor(rng.integers(0, 256, (1, cfg.num_cameras, cfg.image_size[1], cfg.image_size[0], 3), dtype=np.uint8))
     intr = torch.as_tensor(rig.intrinsics()[: cfg.num_cameras][None])
     c2e = torch.as_tensor(rig.cam_to_ego()[: cfg.num_cameras][None])
-    times = {name: [] for name in ABLATION}
+    times = {name: [] for name in names}
     for i in range(warmup + iters):
-        for name in (ABLATION if i % 2 == 0 else ABLATION[::-1]):
+        for name in (names if i % 2 == 0 else names[::-1]):
             t0 = time.perf_counter()
             steps[name].encode(images, intr, c2e)
             if i >= warmup:
@@ -164,12 +187,13 @@ def bench_ablation(model: MapModel, warmup: int = 5, iters: int = 20, seed: int 
 
 
 def format_ablation(rows: list[dict]) -> str:
-    lines = [f"{'config':14s} " + " | ".join(f"{n:>27s}" for n in ABLATION), "-" * (15 + 30 * len(ABLATION))]
+    names = list(rows[0]["encode_ms"]) if rows else list(ABLATION)
+    previous = dict(zip(ABLATION, (ABLATION[0],) + ABLATION[:-1])) | {n: ABLATION[-1] for n in ALTERNATIVES}
+    lines = [f"{'config':14s} " + " | ".join(f"{n:>27s}" for n in names), "-" * (15 + 30 * len(names))]
     for r in rows:
         ms = r["encode_ms"]
-        cells = [f"{ms[n]:8.1f} ms {ms['reference'] / ms[n]:5.2f}x {ms[prev] / ms[n]:5.2f}x step"
-                 for prev, n in zip((ABLATION[0],) + ABLATION[:-1], ABLATION)]
+        cells = [f"{ms[n]:8.1f} ms {ms['reference'] / ms[n]:5.2f}x {ms[previous[n]] / ms[n]:5.2f}x step" for n in names]
         lines.append(f"{r['config']:14s} " + " | ".join(f"{c:>27s}" for c in cells))
     lines.append("encode (backbone + pv2bev) medians, batch 1; x: vs reference, then vs the step before"
-                 " (bf16: vs the float32 fast path)")
+                 f" ({', '.join(ALTERNATIVES)}: vs the float32 fast path, '{ABLATION[-1]}')")
     return "\n".join(lines)

@@ -17,7 +17,7 @@ from bevenv.argtypes import seed as seed_arg
 from bevenv.atomic import check_writable, write_json_atomic
 from bevenv.eval.backend import add_backend_arguments
 
-from .config import CONFIG_NAMES
+from .config import CONFIG_NAMES, RUNTIMES
 
 
 def _names(text: str) -> list[str]:
@@ -126,7 +126,7 @@ def _cmd_features(args) -> int:
         spec = FeatureSpec(checkpoint=str(args.checkpoint), sample_stride=args.sample_stride,
                            score_threshold=args.score_threshold, max_elements=args.max_elements)
         path = cache_features(data, out, spec, threads=args.threads, progress=not args.quiet, workers=args.workers,
-                              backend=args.backend, ray_address=args.ray_address)
+                              backend=args.backend, ray_address=args.ray_address, runtime=args.runtime)
         print(f"features: {path}")
     return 0
 
@@ -214,6 +214,9 @@ def add_commands(sub) -> None:
     fe.add_argument("--score-threshold", type=float, default=0.3)
     fe.add_argument("--max-elements", type=int, default=40)
     fe.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    fe.add_argument("--runtime", choices=RUNTIMES, default="torch",
+                    help="onnxruntime: the encoder's convolutions through ONNX Runtime (pip install 'bevenv[onnx]'); "
+                         "the same features to float rounding, so a cache may mix both")
     fe.add_argument("--workers", type=int, default=1, help="processes, each running whole episodes")
     fe.add_argument("--quiet", action="store_true")
     add_backend_arguments(fe)

@@ -28,6 +28,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from bevenv.types import MAP_POINTS, MapClass
 
 CONFIG_NAMES = ("maptr", "maptrv2", "maptrv2-cl", "streammapnet")
+# How FastEncoder runs the convolutions (.fast, .onnx_runtime); the same outputs to float rounding.
+RUNTIMES = ("torch", "onnxruntime")
 PV2BEV_KINDS = ("lss", "bevformer")
 TEMPORAL_KINDS = ("none", "tsa", "stream")
 DECODER_ATTN = ("deformable", "global")

@@ -157,32 +157,33 @@ FEATURE_RESOURCES = Resources(cpus=1, memory_mb=2048)
 _PERCEPTIONS: dict[tuple, MapPerception] = {}  # per worker process
 
 
-def _perception(spec: FeatureSpec, threads: int) -> MapPerception:
+def _perception(spec: FeatureSpec, threads: int, runtime: str = "torch") -> MapPerception:
     """The map model, loaded once per process (on a Ray worker: from its shipped checkpoint)."""
     path = local_file(spec.checkpoint)
-    key = (path, file_sha256(path), spec.score_threshold, spec.max_elements, threads)
+    key = (path, file_sha256(path), spec.score_threshold, spec.max_elements, threads, runtime)
     if key not in _PERCEPTIONS:
         _PERCEPTIONS.clear()
         _PERCEPTIONS[key] = MapPerception(path, score_threshold=spec.score_threshold, threads=threads,
-                                          max_elements=spec.max_elements)
+                                          max_elements=spec.max_elements, runtime=runtime)
     return _PERCEPTIONS[key]
 
 
 def _shard_in_worker(name: str, shared) -> bytes:
     frames = FrameDataset(shared["data"], cache_shards=1, files=[name])
     (_, rows), = frames.episodes()
-    return npz_bytes(episode_features(_perception(shared["spec"], shared["threads"]), frames, rows, shared["spec"]))
+    perception = _perception(shared["spec"], shared["threads"], shared.get("runtime", "torch"))
+    return npz_bytes(episode_features(perception, frames, rows, shared["spec"]))
 
 
 def cache_features(data_root: str | Path, out_dir: str | Path, spec: FeatureSpec, threads: int = 1,
                    progress: bool = True, workers: int = 1, backend: str | Backend = "local",
-                   ray_address: str | None = None) -> Path:
+                   ray_address: str | None = None, runtime: str = "torch") -> Path:
     """Write ``out_dir/<shard>.npz`` for every shard of ``data_root``; skip the ones done.
     One task per shard on ``backend`` (each worker reads the dataset at ``data_root``, so on
     a cluster that path must be on a shared filesystem); shards are written here only."""
     executor = as_backend(backend, workers, ray_address)  # a bad choice is refused before any work
     frames = FrameDataset(data_root, cache_shards=1)
-    perception = _perception(spec, threads)
+    perception = _perception(spec, threads, runtime)
     out_dir = Path(out_dir)
     ckpt = perception.checkpoint
     manifest = _check_or_write_manifest(out_dir, {
@@ -201,7 +202,7 @@ def cache_features(data_root: str | Path, out_dir: str | Path, spec: FeatureSpec
         else:
             shards[name] = record
     write_json_atomic(out_dir / MANIFEST, manifest)
-    job = Job(_shard_in_worker, {"spec": spec, "data": str(Path(data_root).resolve()), "threads": threads},
+    job = Job(_shard_in_worker, {"spec": spec, "data": str(Path(data_root).resolve()), "threads": threads, "runtime": runtime},
               (spec.checkpoint,), replace(FEATURE_RESOURCES, cpus=threads), describe=lambda name: f"shard {name}")
     bar = Progress(len(todo), f"features {perception.name}", enabled=progress)
     with executor:

@@ -105,9 +105,11 @@ class MapModel(nn.Module):
 
     def features_to_bev(self, feats: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
                         memory: torch.Tensor | None = None, memory_valid: torch.Tensor | None = None,
-                        timings: dict | None = None, sparse: bool = False) -> dict[str, torch.Tensor]:
+                        timings: dict | None = None, sparse: bool = False,
+                        neck_and_stream=None) -> dict[str, torch.Tensor]:
         """Image features (B, K, Cf, fh, fw) -> BEV, as :meth:`encode`; ``sparse``: the
-        BEVFormer-style spatial cross-attention samples only the cameras that see a cell."""
+        BEVFormer-style spatial cross-attention samples only the cameras that see a cell;
+        ``neck_and_stream``: what runs :meth:`neck_and_stream` (default: this module)."""
         out: dict[str, torch.Tensor] = {}
         with _Timer(timings, "pv2bev"):
             if self.cfg.pv2bev == "lss":
@@ -115,13 +117,17 @@ class MapModel(nn.Module):
             else:
                 tsa = self.cfg.temporal == "tsa"
                 bev = self.pv2bev(feats, intrinsics, cam_to_ego, memory if tsa else None, memory_valid if tsa else None, sparse)
-            bev = self.neck(bev)
-            if self.stream is not None:
-                if memory is not None and memory_valid is not None:
-                    memory = memory * memory_valid[:, None, None, None].to(memory.dtype)
-                bev = self.stream(bev, memory)
+            if self.stream is not None and memory is not None and memory_valid is not None:
+                memory = memory * memory_valid[:, None, None, None].to(memory.dtype)
+            bev = (neck_and_stream or self.neck_and_stream)(bev, memory if self.stream is not None else None)
         out["bev"] = bev
         return out
+
+    def neck_and_stream(self, bev: torch.Tensor, memory: torch.Tensor | None = None) -> torch.Tensor:
+        """The BEV neck, then (StreamMapNet) the streaming fusion with the aligned memory
+        (None: an episode's first frame)."""
+        bev = self.neck(bev)
+        return bev if self.stream is None else self.stream(bev, memory)
 
     def decode(self, bev: torch.Tensor, timings: dict | None = None) -> list[dict[str, torch.Tensor]]:
         with _Timer(timings, "decoder"):

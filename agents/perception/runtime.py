@@ -11,7 +11,9 @@ returns the BEV as numpy (C, H, W); ``decode`` runs the MapTR decoder on it and 
 Laplace scales, keeping elements scoring at least ``score_threshold``. ``last_timings``
 holds the milliseconds of the last call's stages: backbone, pv2bev, decode. The encoder
 runs :class:`.fast.FastEncoder` (the reference forward's outputs to float rounding;
-``precision="bfloat16"`` trades that for speed); ``fast=False`` runs the reference forward.
+``precision="bfloat16"`` trades that for speed; ``runtime="onnxruntime"`` runs its
+convolutions through ONNX Runtime, still to float rounding); ``fast=False`` runs the
+reference forward.
 """
 
 from __future__ import annotations
@@ -35,11 +37,11 @@ from .temporal import align_memory
 
 class MapPerception:
     def __init__(self, checkpoint: str | Path | dict, score_threshold: float = 0.4, threads: int | None = None,
-                 max_elements: int | None = None, fast: bool = True, precision: str = "float32"):
+                 max_elements: int | None = None, fast: bool = True, precision: str = "float32", runtime: str = "torch"):
         if threads is not None:
             torch.set_num_threads(max(1, threads))
         self.model, self.cfg, self.checkpoint = model_from_checkpoint(checkpoint)
-        self.encoder = FastEncoder(self.model, precision) if fast else self.model
+        self.encoder = FastEncoder(self.model, precision, runtime) if fast else self.model
         self.name = self.cfg.name
         self.map_classes = tuple(self.cfg.classes)  # what the decoder can produce
         self._source = checkpoint
