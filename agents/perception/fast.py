@@ -55,14 +55,15 @@ PRECISIONS = ("float32", "bfloat16")
 
 class _NeckAndStream(nn.Module):
     """``MapModel.neck_and_stream`` with the memory always given (zeros on a first frame,
-    which is what the fusion uses without one), for export."""
+    which is what the fusion uses without one), for export; a model without the fusion never
+    reads it, and the exported graph has no such input."""
 
     def __init__(self, model: MapModel):
         super().__init__()
         self.model = model
 
     def forward(self, bev: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        return self.model.neck_and_stream(bev, memory if self.model.stream is not None else None)
+        return self.model.neck_and_stream(bev, memory)
 
 
 class FastEncoder:
@@ -80,12 +81,13 @@ class FastEncoder:
         self.model = model
         self.cfg = model.cfg
         self.precision, self.runtime = precision, runtime
-        self.backbone = fold_batchnorm(model.backbone).to(memory_format=torch.channels_last)
+        folded = fold_batchnorm(model.backbone)
+        self.backbone = folded.to(memory_format=torch.channels_last)
         self.neck_and_stream = None  # the model's own
         if runtime == "onnxruntime":
             (w, h), c = self.cfg.image_size, self.cfg.channels
             bev = torch.zeros(1, c, self.cfg.bev_h, self.cfg.bev_w)
-            self.backbone = OrtModule(fold_batchnorm(model.backbone), (torch.zeros(self.cfg.num_cameras, 3, h, w),))
+            self.backbone = OrtModule(folded, (torch.zeros(self.cfg.num_cameras, 3, h, w),))
             ort_neck = OrtModule(_NeckAndStream(model).eval(), (bev, bev))
             self.neck_and_stream = lambda x, memory: ort_neck(x, torch.zeros_like(x) if memory is None else memory)
 

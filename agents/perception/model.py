@@ -119,7 +119,7 @@ class MapModel(nn.Module):
                 bev = self.pv2bev(feats, intrinsics, cam_to_ego, memory if tsa else None, memory_valid if tsa else None, sparse)
             if self.stream is not None and memory is not None and memory_valid is not None:
                 memory = memory * memory_valid[:, None, None, None].to(memory.dtype)
-            bev = (neck_and_stream or self.neck_and_stream)(bev, memory if self.stream is not None else None)
+            bev = (neck_and_stream or self.neck_and_stream)(bev, memory)  # read only by the stream fusion
         out["bev"] = bev
         return out
 
